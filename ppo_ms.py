@@ -270,6 +270,20 @@ class Agent(nn.Module):
         return self.actor_mean(self.obs_norm(raw_obs))
 
 
+def numpy_policy(actor, obs_norm):
+    """A numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed: on one small
+    state numpy's calls cost a fraction of torch's. Same maths; float rounding may differ (1e-7)."""
+    layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in actor if isinstance(m, nn.Linear)]
+    mean, scale = obs_norm.mean.numpy().copy(), (1.0 / torch.sqrt(obs_norm.var + 1e-8)).numpy()
+
+    def mean_action(raw_obs):
+        x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs
+        for w, b in layers:
+            x = np.tanh(x @ w + b)
+        return x
+    return mean_action
+
+
 def make_ms(obs_dim, act_dim, generator):
     """MS: the actor's architecture (Sec. 4), initialised from MS's own generator. nn.Linear's
     default init draws from the global generator, so its state is restored afterwards."""
@@ -338,15 +352,17 @@ class RewardScaler:
 
     def __call__(self, rewards, dones):
         self.ret = self.ret * self.gamma + rewards
-        self.mean, self.var, self.count = merge_moments(
-            self.mean, self.var, self.count, self.ret.mean(), self.ret.var(), len(self.ret))
+        self.mean, self.var, self.count = merge_moments(  # Python floats: numpy scalars are slow here
+            self.mean, self.var, self.count, float(self.ret.mean()), float(self.ret.var()), len(self.ret))
         self.ret[dones] = 0.0
         return np.clip(rewards / np.sqrt(self.var + 1e-8), -10.0, 10.0)
 
 
-def to_env_action(action, low, high):
-    """Policy space [-1, 1] (clipped) to the env's bounds."""
-    return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+def to_env_action(policy_action, low, high):
+    """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
+    if low is None:
+        return policy_action
+    return low + (policy_action + 1.0) * 0.5 * (high - low)
 
 
 # ----------------------------------------------------------------------------- checks and files
@@ -367,7 +383,10 @@ def spaces_of(env_id):
     if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
         raise UsageError(f"{env_id} has action space {act} and observation space {obs}; "
                          "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)")
-    return obs.shape[0], act.shape[0], act.low.astype(np.float64), act.high.astype(np.float64)
+    low, high = act.low.astype(np.float64), act.high.astype(np.float64)
+    if np.all(low == -1.0) and np.all(high == 1.0):
+        low = high = None  # the policy's own range: no rescaling
+    return obs.shape[0], act.shape[0], low, high
 
 
 def check_args(args):
@@ -420,8 +439,7 @@ def save_json(obj, path):
 
 def save_agent(path, agent, ms, args, spaces):
     obs_dim, act_dim, low, high = spaces
-    ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim,
-            "action_low": low.tolist(), "action_high": high.tolist()}
+    ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim}
     if ms is not None:
         ckpt["ms"] = ms.state_dict()
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
@@ -467,7 +485,7 @@ def evaluate(agent, env_id, episodes, noise, seed, num_envs, low, high):
     while active:
         with torch.inference_mode():
             mean = agent.mean_action(torch.as_tensor(perturb_state(obs, rng, noise), dtype=torch.float32))
-        obs, rewards, term, trunc, _ = step_envs([envs[i] for i in active], to_env_action(mean.numpy(), low, high))
+        obs, rewards, term, trunc, _ = step_envs([envs[i] for i in active], to_env_action(mean.numpy().clip(-1.0, 1.0), low, high))
         ep_return += rewards
         ep_length += 1
         keep = np.ones(len(active), dtype=bool)
@@ -554,9 +572,10 @@ def train(args):
 
     envs, next_obs = make_envs(args.env_id, N, args.seed)
     agent = Agent(obs_dim, act_dim, args.norm_obs)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     ms = make_ms(obs_dim, act_dim, ms_rng) if args.ms else None
-    ms_optimizer = torch.optim.Adam(ms.parameters(), lr=args.learning_rate, eps=1e-5) if ms else None
+    # One Adam, MS's parameters in a group of their own (Adam acts per parameter: the same as two Adams)
+    param_groups = [{"params": list(agent.parameters())}] + ([{"params": list(ms.parameters())}] if ms else [])
+    optimizer = torch.optim.Adam(param_groups, lr=args.learning_rate, eps=1e-5, fused=True)
     ms_dataset = MSDataset(args.ms_dataset_size)
     reward_scaler = RewardScaler(N, args.gamma) if args.norm_reward else None
 
@@ -570,7 +589,8 @@ def train(args):
     recent_returns, best_return, episodes = deque(maxlen=10), -math.inf, 0
     ms_trained, ms_active_from = False, None
     run_totals = dict.fromkeys(["ms_drawn", "actions_after_activation", "clipped", "ms_clipped"], 0)
-    global_step, train_time, best_avg_return, interrupted = 0, 0.0, -math.inf, False
+    global_step, best_avg_return, interrupted = 0, -math.inf, False
+    seconds = {"rollout": 0.0, "update": 0.0}  # training time, split
     start_time = time.time()
 
     columns = ["global_step", "std", "episodic_return", "ms_active", "ms_dataset_pairs", "ms_sample_fraction",
@@ -586,7 +606,7 @@ def train(args):
     for iteration in range(1, num_iterations + 1):
         iteration_start = time.time()
         lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations) if args.anneal_lr else args.learning_rate
-        for group in optimizer.param_groups + (ms_optimizer.param_groups if ms else []):
+        for group in optimizer.param_groups:
             group["lr"] = lr
         # Fig. 2: one fixed std for agent and MS through the rollout
         std = std_schedule(global_step, std_init, decay_rate, decay_freq, std_min)
@@ -599,18 +619,18 @@ def train(args):
         use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms_active else np.ones((T, N), bool)
         iteration_returns, truncated_final = [], []
 
+        agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
+        ms_policy = numpy_policy(ms, agent.obs_norm) if ms_active else None
         for step in range(T):
             obs_buf[step] = next_obs
-            with torch.inference_mode():
-                obs_t = torch.from_numpy(obs_buf[step])
-                mean = agent.mean_action(obs_t)
-                if not use_agent[step].all():  # MS's mean only where MS draws
-                    mean = torch.where(torch.from_numpy(use_agent[step])[:, None], mean, ms(agent.obs_norm(obs_t)))
+            mean = agent_policy(obs_buf[step])
+            if ms_active and not use_agent[step].all():  # MS's mean only where MS draws
+                mean = np.where(use_agent[step][:, None], mean, ms_policy(obs_buf[step]))
             # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps
-            action = mean.numpy() + std * noise[step]
+            action = mean + std * noise[step]
             actions_buf[step] = action
-            raw_obs = next_obs
-            next_obs, reward, term, trunc, final_obs = step_envs(envs, to_env_action(action, low, high))
+            policy_action, raw_obs = np.clip(action, -1.0, 1.0), next_obs
+            next_obs, reward, term, trunc, final_obs = step_envs(envs, to_env_action(policy_action, low, high))
             done = term | trunc
             rewards_buf[step] = reward_scaler(reward, done) if reward_scaler else reward
             terms_buf[step], dones_buf[step] = term, done
@@ -619,10 +639,9 @@ def train(args):
             ep_return += reward
             ep_length += 1
             if ms is not None:
-                clipped_action = np.clip(action, -1.0, 1.0)
                 for i in range(N):
                     ep_states[i].append(raw_obs[i])
-                    ep_actions[i].append(clipped_action[i])
+                    ep_actions[i].append(policy_action[i])
             for i in np.flatnonzero(done):
                 episodes += 1
                 best_return = max(best_return, ep_return[i])
@@ -647,6 +666,8 @@ def train(args):
         if stop.requested:
             interrupted = True
             break
+        seconds["rollout"] += time.time() - iteration_start
+        update_start = time.time()
 
         # Values and the behaviour log-prob, batched: agent, MS and normaliser were fixed in the rollout
         b_obs = torch.from_numpy(obs_buf.reshape(batch_size, obs_dim))
@@ -681,9 +702,14 @@ def train(args):
         # Eq. 3.4's entropy S: a constant with a fixed std (no gradient); kept in the loss and logged
         entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
         clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs and minibatches
-        grad_steps = 0
+        ms_loss, train_ms = None, ms is not None and len(ms_dataset) > 0
+        epochs_run = 0
+        if train_ms:
+            ms_states, ms_actions = ms_dataset.tensors()
+            ms_nstates = agent.obs_norm(ms_states)
         for epoch in range(args.update_epochs):
             perm = torch.randperm(batch_size)
+            epoch_ratio = torch.empty(batch_size)
             for start in range(0, batch_size, minibatch_size):
                 idx = perm[start:start + minibatch_size]
                 new_mean = agent.actor_mean(b_nobs[idx])
@@ -704,42 +730,36 @@ def train(args):
                 loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
                 if args.penalty_coef:
                     loss = loss + args.penalty_coef * ((new_mean - b_actions[idx]) ** 2).mean()
+                if train_ms:  # Eq. 4.1 / Alg. 1 update(MS, Dataset_MS): MSE to the stored actions
+                    ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
+                    ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
+                    loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                if train_ms:
+                    nn.utils.clip_grad_norm_(ms.parameters(), args.max_grad_norm)
                 optimizer.step()
-                grad_steps += 1
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1) - (new_logprob - b_behavior_lp[idx])).mean()
-                    is_clipped = (ratio - 1).abs() > args.clip_coef
-                    mb_ms = b_ms_drawn[idx]
-                    clipped += torch.stack([(is_clipped & ~mb_ms).sum(), (is_clipped & mb_ms).sum()])
+                epoch_ratio[idx] = ratio.detach()
+            # Table 4: clipped samples (|ratio - 1| > eps) by source; CleanRL's approximate KL
+            approx_kl = ((epoch_ratio - 1) - epoch_ratio.log()).mean()
+            is_clipped = (epoch_ratio - 1).abs() > args.clip_coef
+            clipped += torch.stack([(is_clipped & ~b_ms_drawn).sum(), (is_clipped & b_ms_drawn).sum()])
+            epochs_run += 1
             if args.target_kl is not None and approx_kl > args.target_kl:
                 break
 
-        # Eq. 4.1 / Alg. 1 update(MS, Dataset_MS): MSE to the stored actions, as many steps as the actor took
-        ms_loss = None
-        if ms is not None and len(ms_dataset):
-            states, actions = ms_dataset.tensors()
-            for _ in range(grad_steps):
-                idx = torch.randint(len(states), (minibatch_size,), generator=ms_rng)
-                ms_loss = ((ms(agent.obs_norm(states[idx])) - actions[idx]) ** 2).mean()
-                ms_optimizer.zero_grad()
-                ms_loss.backward()
-                nn.utils.clip_grad_norm_(ms.parameters(), args.max_grad_norm)
-                ms_optimizer.step()
-            ms_trained = True
-
+        ms_trained = ms_trained or train_ms
         with torch.no_grad():
             # Eq. 4.5: penalty, MSE between the behaviour actions and the updated actor's mean actions
             penalty = ((agent.actor_mean(b_nobs) - b_actions) ** 2).mean().item()
         agent.obs_norm.update(b_obs)  # once per iteration, after the update (DESIGN.md, section 1)
-        train_time += time.time() - iteration_start
+        seconds["update"] += time.time() - update_start
+        train_time = sum(seconds.values())
 
         # Logging (Table 4 shares; Fig. 6 penalty)
         n_ms = int(b_ms_drawn.sum())
         n_clipped_agent, n_clipped_ms = clipped.tolist()
-        seen = grad_steps * minibatch_size / batch_size  # passes over the batch
         if ms_active:
             run_totals["ms_drawn"] += n_ms
             run_totals["actions_after_activation"] += batch_size
@@ -751,7 +771,7 @@ def train(args):
                "ms_active": int(ms_active), "ms_dataset_pairs": len(ms_dataset), "ms_sample_fraction": n_ms / batch_size,
                "ms_loss": "" if ms_loss is None else ms_loss.item(),
                "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
-               "agent_clip_fraction": n_clipped_agent / max(1.0, seen * (batch_size - n_ms)),
+               "agent_clip_fraction": n_clipped_agent / max(1, epochs_run * (batch_size - n_ms)),
                "penalty": penalty, "policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
                "approx_kl": approx_kl.item(), "sps": sps}
         progress_csv.writerow(row)
@@ -776,7 +796,7 @@ def train(args):
     for env in envs:
         env.close()
     summary = {
-        "env_id": args.env_id, "seed": args.seed, "total_timesteps": args.total_timesteps, "global_step": global_step,
+        "env_id": args.env_id, "exp_name": args.exp_name, "seed": args.seed, "total_timesteps": args.total_timesteps, "global_step": global_step,
         "ms_enabled": args.ms, "ms_p": args.ms_p, "behavior_logprob": args.behavior_logprob,
         "ms_threshold_mode": args.ms_threshold_mode, "ms_threshold": None if threshold is None else float(threshold),
         "ms_active_from_step": ms_active_from, "ms_dataset_pairs": len(ms_dataset),
@@ -784,7 +804,8 @@ def train(args):
         "ms_clip_share": run_totals["ms_clipped"] / max(1, run_totals["clipped"]),
         "final_avg_return": float(np.mean(recent_returns)) if recent_returns else None,
         "best_return": float(best_return) if episodes else None, "episodes": episodes,
-        "sps": int(global_step / train_time) if train_time else 0, "wall_s": round(time.time() - start_time, 2),
+        "sps": int(global_step / max(1e-9, sum(seconds.values()))),
+        **{f"time_{k}_s": round(v, 3) for k, v in seconds.items()}, "wall_s": round(time.time() - start_time, 2),
         "std_preset": args.std_preset, "run_name": run_name, "interrupted": interrupted}
     save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args, spaces)
     save_json(summary, os.path.join(run_dir, "summary.json"))
