@@ -294,13 +294,28 @@ def make_ms(obs_dim, act_dim, generator):
 # ----------------------------------------------------------------------------- Dataset_MS
 class MSDataset:
     """Dataset_MS (Alg. 1): whole episodes whose return reached threshold_MS, as (raw state,
-    action in [-1, 1]) pairs; FIFO over episodes, at most `max_pairs` pairs."""
+    action in [-1, 1]) pairs; FIFO over episodes, at most `max_pairs` pairs. It also keeps each
+    env's episode in progress, across rollouts, until it ends."""
 
-    def __init__(self, max_pairs):
+    def __init__(self, max_pairs, num_envs):
         self.max_pairs, self.episodes, self.num_pairs, self._cache = max_pairs, deque(), 0, None
+        self.current = [([], []) for _ in range(num_envs)]
 
     def __len__(self):
         return self.num_pairs
+
+    def record(self, states, actions):
+        """One step of every env: the states acted on and the actions taken (not modified later)."""
+        for (ep_states, ep_actions), state, action in zip(self.current, states, actions):
+            ep_states.append(state)
+            ep_actions.append(action)
+
+    def end_episode(self, env_index, episode_return, threshold):
+        """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
+        states, actions = self.current[env_index]
+        self.current[env_index] = ([], [])
+        if episode_return >= threshold:
+            self.add(np.array(states, np.float32), np.array(actions, np.float32), episode_return)
 
     def add(self, states, actions, episode_return):
         if len(states) > self.max_pairs:
@@ -576,16 +591,14 @@ def train(args):
     # One Adam, MS's parameters in a group of their own (Adam acts per parameter: the same as two Adams)
     param_groups = [{"params": list(agent.parameters())}] + ([{"params": list(ms.parameters())}] if ms else [])
     optimizer = torch.optim.Adam(param_groups, lr=args.learning_rate, eps=1e-5, fused=True)
-    ms_dataset = MSDataset(args.ms_dataset_size)
+    ms_dataset = MSDataset(args.ms_dataset_size, N)
     reward_scaler = RewardScaler(N, args.gamma) if args.norm_reward else None
 
     # Rollout storage (the replay buffer of Alg. 1): raw states, unclipped actions
     obs_buf = np.zeros((T, N, obs_dim), dtype=np.float32)
     actions_buf = np.zeros((T, N, act_dim), dtype=np.float32)
     rewards_buf, terms_buf, dones_buf = np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool)
-    # Each env's episode in progress: its return and, for Dataset_MS, its (state, action) pairs
-    ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=int)
-    ep_states, ep_actions = [[] for _ in range(N)], [[] for _ in range(N)]
+    ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=int)  # each env's episode in progress
     recent_returns, best_return, episodes = deque(maxlen=10), -math.inf, 0
     ms_trained, ms_active_from = False, None
     run_totals = dict.fromkeys(["ms_drawn", "actions_after_activation", "clipped", "ms_clipped"], 0)
@@ -639,9 +652,7 @@ def train(args):
             ep_return += reward
             ep_length += 1
             if ms is not None:
-                for i in range(N):
-                    ep_states[i].append(raw_obs[i])
-                    ep_actions[i].append(policy_action[i])
+                ms_dataset.record(raw_obs, policy_action)
             for i in np.flatnonzero(done):
                 episodes += 1
                 best_return = max(best_return, ep_return[i])
@@ -656,9 +667,7 @@ def train(args):
                         if threshold is not None and new_threshold > threshold:
                             ms_dataset.drop_below(new_threshold)
                         threshold = new_threshold
-                    if ep_return[i] >= threshold:
-                        ms_dataset.add(np.array(ep_states[i], np.float32), np.array(ep_actions[i], np.float32), ep_return[i])
-                    ep_states[i], ep_actions[i] = [], []
+                    ms_dataset.end_episode(i, ep_return[i], threshold)
                 ep_return[i], ep_length[i] = 0.0, 0
             global_step += N
             if stop.requested:
@@ -828,9 +837,10 @@ def main(argv=None):
             evaluate_checkpoint(args)
         else:
             args.env_id = args.env_id or "Hopper-v4"
-            train(args)
+            if train(args)["interrupted"]:
+                sys.exit(130)  # as a shell reports Ctrl-C; the run's files are saved
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, whatever e holds
         sys.exit(2)
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
