@@ -426,3 +426,89 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     rows = load_progress(tmp_path / "stopped")
     assert len(rows) >= 2 and int(rows[-1]["global_step"]) <= summary["global_step"]
     assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path / "stopped"))
+
+
+# ----------------------------------------------------------------------------- run_all.sh and report.py
+def run_all(tmp_path, **env):
+    env = {**os.environ, "PY": sys.executable, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg",
+           "OUT": str(tmp_path / "runs"), "RESULTS": str(tmp_path / "results"), **env}
+    return subprocess.run(["bash", os.path.join(HERE, "run_all.sh")], capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+def test_run_all_dry_run_prints_the_grid_and_starts_nothing(tmp_path):
+    r = run_all(tmp_path, DRY_RUN="1", SEEDS="2", QUESTIONS="1", SWEEP="1")
+    assert r.returncode == 0, r.stderr
+    commands = [line for line in r.stdout.splitlines() if line and not line.startswith("#")]
+    runs = [c for c in commands if "ppo_ms.py" in c]
+    # 4 envs x 2 seeds x (PPO, PPO_MS) + Hopper's 2 x (weak PPO, selected, dynamic, weak MS) + 20 sweep factors x 2
+    assert len(runs) == 4 * 2 * 2 + 2 * 4 + 20 * 2
+    assert sum("--no-ms" in c for c in runs) == 4 * 2 + 2
+    assert all("--ppo-best-return $(" in c for c in runs if "--exp-name ppo_ms" in c and "dynamic" not in c)
+    assert commands[-1].endswith(f"--out {tmp_path / 'results'}")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_run_all_quick_end_to_end(tmp_path):
+    start = time.time()
+    r = run_all(tmp_path, QUICK="1")
+    assert r.returncode == 0, r.stderr
+    assert time.time() - start < 180
+    for env_id in ("Hopper-v4", "BipedalWalker-v3"):
+        for method in ("ppo", "ppo_ms"):
+            run_dir = tmp_path / "runs" / f"{env_id}__{method}__standard__s1"
+            assert (run_dir / "summary.json").is_file() and (run_dir / "eval.json").is_file(), run_dir
+        ms_summary = json.loads((tmp_path / "runs" / f"{env_id}__ppo_ms__standard__s1" / "summary.json").read_text())
+        ppo_summary = json.loads((tmp_path / "runs" / f"{env_id}__ppo__standard__s1" / "summary.json").read_text())
+        assert ms_summary["ms_threshold"] == pytest.approx(threshold_ms(ppo_summary["best_return"], 0.8))
+    for name in ("curves.png", "violins.png", "penalty.png", "results.md"):
+        assert (tmp_path / "results" / name).stat().st_size > 0, name
+    # resumable: a second call finds every run done and starts none
+    again = run_all(tmp_path, QUICK="1")
+    assert again.returncode == 0 and " steps, final avg return" not in again.stdout
+
+
+def write_fake_run(root, env_id, exp_name, seed, final, returns, eval_returns):
+    run_dir = root / f"{env_id}__{exp_name}__s{seed}"
+    run_dir.mkdir(parents=True)
+    summary = {"env_id": env_id, "exp_name": exp_name, "seed": seed, "std_preset": "standard", "global_step": 3000,
+               "final_avg_return": final, "best_return": max(returns), "ms_sample_fraction": 0.05 * seed,
+               "ms_clip_share": 0.1 * seed, "ms_active_from_step": 1000 * seed, "interrupted": False}
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    with open(run_dir / "progress.csv", "w") as f:
+        f.write("global_step,episodic_return,penalty\n")
+        for k, ret in enumerate(returns):
+            f.write(f"{1000 * (k + 1)},{ret},{0.1 / (k + 1)}\n")
+    with open(run_dir / "eval.csv", "w") as f:
+        f.write("episode,return,length\n" + "".join(f"{k},{r!r},10\n" for k, r in enumerate(eval_returns)))
+    (run_dir / "eval.json").write_text(json.dumps({"noise": "mixed"}))
+
+
+def test_report_tables_match_direct_computation(tmp_path):
+    import report
+    from scipy import stats as sps
+    finals = {"ppo": [10.0, 30.0, 20.0, 100.0], "ppo_ms": [15.0, 25.0, 35.0, 45.0]}
+    evals = {}
+    for method, values in finals.items():
+        for seed, final in enumerate(values, start=1):
+            e = [final + k for k in range(5)]
+            evals.setdefault(method, []).extend(e)
+            write_fake_run(tmp_path / "runs", "Hopper-v4", method, seed, final, [1.0, final, 2.0], e)
+    lines = report.write_report(report.load_runs(str(tmp_path / "runs")), str(tmp_path / "out"))
+    text = (tmp_path / "out" / "results.md").read_text()
+    row = lambda method: next(l for l in lines if l.startswith(f"| Hopper-v4 | {method} |"))
+    ppo_row, ms_row = row("PPO"), row("PPO_MS")
+    assert float(ppo_row.split("|")[5]) == pytest.approx(25.0)  # IQM of 10, 20, 30, 100: mean of 20 and 30
+    assert float(ms_row.split("|")[5]) == pytest.approx(sps.trim_mean(finals["ppo_ms"], 0.25))
+    assert float(ppo_row.split("|")[7]) == 1450.77 and float(ms_row.split("|")[7]) == 2270.31  # the paper's
+    low, high = (float(x) for x in ppo_row.split("|")[6].strip(" []").split(","))
+    assert 10.0 <= low <= 25.0 <= high <= 100.0
+    table3 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS | 20 |")][0].split("|")
+    x = np.array(evals["ppo_ms"])
+    assert [float(v) for v in table3[5:10]] == pytest.approx([x.mean(), x.std(), np.median(x), x.max(), x.min()], abs=0.05)
+    table4 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS |") and "%" in l][0]
+    assert "12.50%" in table4 and "87.50%" in table4 and "25.00%" in table4  # mean of 0.05..0.20; 0.1..0.4
+    assert "1000, 2000, 3000, 4000" in table4 and "paper" in text
+    for name in ("curves.png", "violins.png", "penalty.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    assert report.best_return(report.load_runs(str(tmp_path / "runs")), "Hopper-v4", "standard", "ppo") == 100.0
