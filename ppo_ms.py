@@ -721,8 +721,9 @@ def train(args):
             epoch_ratio = torch.empty(batch_size)
             for start in range(0, batch_size, minibatch_size):
                 idx = perm[start:start + minibatch_size]
-                new_mean = agent.actor_mean(b_nobs[idx])
-                new_value = agent.critic(b_nobs[idx]).view(-1)
+                mb_nobs, mb_values = b_nobs[idx], b_values[idx]
+                new_mean = agent.actor_mean(mb_nobs)
+                new_value = agent.critic(mb_nobs).view(-1)
                 new_logprob = gaussian_logprob(b_actions[idx], new_mean, std)
                 mb_advantages = b_advantages[idx]
                 if args.norm_adv:
@@ -732,7 +733,7 @@ def train(args):
                 # Eq. 3.5: value loss (clipped around the old value, as CleanRL does)
                 v_loss = (new_value - b_returns[idx]) ** 2
                 if args.clip_vloss:
-                    v_clipped = b_values[idx] + (new_value - b_values[idx]).clamp(-args.clip_coef, args.clip_coef)
+                    v_clipped = mb_values + (new_value - mb_values).clamp(-args.clip_coef, args.clip_coef)
                     v_loss = torch.max(v_loss, (v_clipped - b_returns[idx]) ** 2)
                 v_loss = 0.5 * v_loss.mean()
                 # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
