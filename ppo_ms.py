@@ -46,112 +46,61 @@ MS_SEED_OFFSET = 1_000_003  # MS's own generator: seed + this (DESIGN.md, sectio
 
 @dataclass
 class Args:
-    exp_name: str = "ppo_ms"
-    """the name of this experiment (part of the default run name)"""
-    seed: int = 1
-    """seed of torch, numpy, the envs; MS uses its own generator seeded from it"""
-    torch_deterministic: bool = True
-    """torch.backends.cudnn.deterministic"""
-    cuda: bool = False
-    """use CUDA when available (these 64-unit nets are faster on the CPU)"""
-    torch_threads: int = 1
-    """torch CPU threads (1 is fastest for nets this small on 2 cores)"""
-    track: bool = False
-    """log to Weights and Biases (needs the wandb package)"""
-    wandb_project_name: str = "ppo_ms"
-    """the wandb project"""
-    wandb_entity: Optional[str] = None
-    """the wandb entity (team)"""
-    output_dir: str = "runs"
-    """folder holding the run folders"""
-    run_name: Optional[str] = None
-    """run folder name (default {env_id}__{exp_name}__{seed}__{unix time})"""
-    progress: bool = True
-    """show a progress bar"""
+    exp_name: str = "ppo_ms"  # the name of this experiment (part of the default run name)
+    seed: int = 1  # seed of torch, numpy, the envs; MS uses its own generator seeded from it
+    torch_deterministic: bool = True  # torch.backends.cudnn.deterministic
+    cuda: bool = False  # use CUDA when available (these 64-unit nets are faster on the CPU)
+    torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
+    track: bool = False  # log to Weights and Biases (needs the wandb package)
+    wandb_project_name: str = "ppo_ms"  # the wandb project
+    wandb_entity: Optional[str] = None  # the wandb entity (team)
+    output_dir: str = "runs"  # folder holding the run folders
+    run_name: Optional[str] = None  # run folder name (default {env_id}__{exp_name}__{seed}__{unix time})
+    progress: bool = True  # show a progress bar
 
-    env_id: Optional[str] = None
-    """gymnasium env id with a Box action space (default Hopper-v4; with --eval-only, the checkpoint's)"""
-    total_timesteps: int = 1_000_000
-    """total env steps of training (the paper uses 5M)"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of the agent and of MS"""
-    num_envs: int = 1
-    """parallel envs"""
-    num_steps: int = 2048
-    """steps per env per rollout"""
-    anneal_lr: bool = True
-    """anneal the learning rate linearly to 0"""
-    gamma: float = 0.99
-    """discount factor"""
-    gae_lambda: float = 0.95
-    """GAE lambda (1.0 gives Monte-Carlo returns minus the value)"""
-    num_minibatches: int = 32
-    """minibatches per epoch"""
-    update_epochs: int = 10
-    """epochs K per update"""
-    norm_adv: bool = True
-    """normalise advantages per minibatch"""
-    clip_coef: float = 0.2
-    """PPO clip epsilon (Eq. 3.2, 4.4)"""
-    clip_vloss: bool = True
-    """clip the value loss as CleanRL does"""
-    ent_coef: float = 0.01
-    """entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)"""
-    vf_coef: float = 0.5
-    """value loss weight c1 (Eq. 3.4)"""
-    max_grad_norm: float = 0.5
-    """gradient-norm clip (agent and MS)"""
-    target_kl: Optional[float] = None
-    """stop the epochs early past this approximate KL"""
-    norm_obs: bool = True
-    """normalise observations by running statistics kept inside the model"""
-    norm_reward: bool = True
-    """scale rewards by the running std of the discounted return"""
+    env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: the checkpoint's)
+    total_timesteps: int = 1_000_000  # total env steps of training (the paper uses 5M)
+    learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
+    num_envs: int = 1  # parallel envs
+    num_steps: int = 2048  # steps per env per rollout
+    anneal_lr: bool = True  # anneal the learning rate linearly to 0
+    gamma: float = 0.99  # discount factor
+    gae_lambda: float = 0.95  # GAE lambda (1.0 gives Monte-Carlo returns minus the value)
+    num_minibatches: int = 32  # minibatches per epoch
+    update_epochs: int = 10  # epochs K per update
+    norm_adv: bool = True  # normalise advantages per minibatch
+    clip_coef: float = 0.2  # PPO clip epsilon (Eq. 3.2, 4.4)
+    clip_vloss: bool = True  # clip the value loss as CleanRL does
+    ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)
+    vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4)
+    max_grad_norm: float = 0.5  # gradient-norm clip (agent and MS)
+    target_kl: Optional[float] = None  # stop the epochs early past this approximate KL
+    norm_obs: bool = True  # normalise observations by running statistics kept inside the model
+    norm_reward: bool = True  # scale rewards by the running std of the discounted return
 
-    std_preset: Literal["standard", "greedy"] = "standard"
-    """std schedule of Table 1"""
-    std_init: Optional[float] = None
-    """initial std (overrides the preset)"""
-    std_decay_rate: Optional[float] = None
-    """std decrement per decay period (overrides the preset)"""
-    std_decay_freq: Optional[int] = None
-    """env steps per decay period (overrides the preset)"""
-    std_min: Optional[float] = None
-    """minimum std (overrides the preset)"""
+    std_preset: Literal["standard", "greedy"] = "standard"  # std schedule of Table 1
+    std_init: Optional[float] = None  # initial std (overrides the preset)
+    std_decay_rate: Optional[float] = None  # std decrement per decay period (overrides the preset)
+    std_decay_freq: Optional[int] = None  # env steps per decay period (overrides the preset)
+    std_min: Optional[float] = None  # minimum std (overrides the preset)
 
-    ms: bool = True
-    """use Model-Support (--no-ms is plain PPO)"""
-    ms_p: float = 0.95
-    """probability p that the agent, not MS, draws an action (Eq. 4.2)"""
-    ms_threshold_factor: float = 0.8
-    """factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|"""
-    ms_threshold: Optional[float] = None
-    """absolute threshold_MS (wins over everything else)"""
-    ppo_best_return: Optional[float] = None
-    """PPO's best return for Eq. 5.1 (default: the built-in table)"""
-    ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"
-    """dynamic: Eq. 5.1 on this run's best return so far (Sec. 10)"""
-    ms_dataset_size: int = 200_000
-    """Dataset_MS bound in state-action pairs (FIFO over whole episodes)"""
-    behavior_logprob: Literal["mixture", "selected"] = "mixture"
-    """Eq. 4.3's denominator: the mixture density, or the drawing policy's density"""
-    penalty_coef: float = 0.0
-    """weight of the penalty of Eq. 4.5 in the loss (0: logged only)"""
+    ms: bool = True  # use Model-Support (--no-ms is plain PPO)
+    ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
+    ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
+    ms_threshold: Optional[float] = None  # absolute threshold_MS (wins over everything else)
+    ppo_best_return: Optional[float] = None  # PPO's best return for Eq. 5.1 (default: the built-in table)
+    ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far (Sec. 10)
+    ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
+    behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawing policy's
+    penalty_coef: float = 0.0  # weight of the penalty of Eq. 4.5 in the loss (0: logged only)
 
-    eval_episodes: int = 10
-    """noisy-test episodes after training (the paper uses 500)"""
-    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"
-    """state noise of the test (Sec. 7): mixed picks add or mul at random every step"""
-    eval_seed: int = 12345
-    """seed of the test's envs and noise"""
-    eval_envs: int = 8
-    """parallel envs of the test"""
-    eval_only: bool = False
-    """only test the agent of --checkpoint"""
-    checkpoint: Optional[str] = None
-    """agent.pt to test with --eval-only"""
-    save_best: bool = False
-    """also keep agent_best.pt, the agent at its best average training return"""
+    eval_episodes: int = 10  # noisy-test episodes after training (the paper uses 500)
+    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7 state noise; mixed: add or mul per step
+    eval_seed: int = 12345  # seed of the test's envs and noise
+    eval_envs: int = 8  # parallel envs of the test
+    eval_only: bool = False  # only test the agent of --checkpoint
+    checkpoint: Optional[str] = None  # agent.pt to test with --eval-only
+    save_best: bool = False  # also keep agent_best.pt, the agent at its best average training return
 
 
 class UsageError(Exception):
@@ -273,8 +222,9 @@ class Agent(nn.Module):
 def numpy_policy(actor, obs_norm):
     """A numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed: on one small
     state numpy's calls cost a fraction of torch's. Same maths; float rounding may differ (1e-7)."""
-    layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in actor if isinstance(m, nn.Linear)]
-    mean, scale = obs_norm.mean.numpy().copy(), (1.0 / torch.sqrt(obs_norm.var + 1e-8)).numpy()
+    cpu = lambda t: t.detach().cpu().numpy().copy()
+    layers = [(cpu(m.weight).T.copy(), cpu(m.bias)) for m in actor if isinstance(m, nn.Linear)]
+    mean, scale = cpu(obs_norm.mean), cpu(1.0 / torch.sqrt(obs_norm.var + 1e-8))
 
     def mean_action(raw_obs):
         x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs
@@ -440,9 +390,8 @@ def fixed_threshold(args):
 
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
-    tmp = f"{path}.tmp"
-    write(tmp)
-    os.replace(tmp, path)
+    write(f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
 
 
 def save_json(obj, path):
@@ -584,10 +533,11 @@ def train(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
     ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")  # for the update
 
     envs, next_obs = make_envs(args.env_id, N, args.seed)
-    agent = Agent(obs_dim, act_dim, args.norm_obs)
-    ms = make_ms(obs_dim, act_dim, ms_rng) if args.ms else None
+    agent = Agent(obs_dim, act_dim, args.norm_obs).to(device)
+    ms = make_ms(obs_dim, act_dim, ms_rng).to(device) if args.ms else None
     # One Adam, MS's parameters in a group of their own (Adam acts per parameter: the same as two Adams)
     param_groups = [{"params": list(agent.parameters())}] + ([{"params": list(ms.parameters())}] if ms else [])
     optimizer = torch.optim.Adam(param_groups, lr=args.learning_rate, eps=1e-5, fused=True)
@@ -679,21 +629,20 @@ def train(args):
         update_start = time.time()
 
         # Values and the behaviour log-prob, batched: agent, MS and normaliser were fixed in the rollout
-        b_obs = torch.from_numpy(obs_buf.reshape(batch_size, obs_dim))
-        b_actions = torch.from_numpy(actions_buf.reshape(batch_size, act_dim))
-        b_ms_drawn = torch.from_numpy(~use_agent.reshape(batch_size))
+        to_device = lambda x: torch.as_tensor(x, dtype=torch.float32).to(device)
+        value_of = lambda raw: agent.critic(agent.obs_norm(to_device(raw))).view(-1).cpu().numpy().astype(np.float64)
+        b_obs = to_device(obs_buf.reshape(batch_size, obs_dim))
+        b_actions = to_device(actions_buf.reshape(batch_size, act_dim))
+        b_ms_drawn = torch.from_numpy(~use_agent.reshape(batch_size)).to(device)
         with torch.no_grad():
             b_nobs = agent.obs_norm(b_obs)  # the normaliser stays frozen through the update
             b_agent_mean = agent.actor_mean(b_nobs)
-            values = agent.critic(b_nobs).view(T, N).numpy().astype(np.float64)
+            values = value_of(b_obs).reshape(T, N)
             # value of the state each step reached: the next step's, V(final state) on truncation, 0 on termination
             next_values = np.empty_like(values)
-            next_values[:-1] = values[1:]
-            next_values[-1] = agent.critic(agent.obs_norm(torch.as_tensor(next_obs, dtype=torch.float32))).view(-1).numpy()
+            next_values[:-1], next_values[-1] = values[1:], value_of(next_obs)
             if truncated_final:
-                final_states = torch.as_tensor(np.stack([o for _, _, o in truncated_final]), dtype=torch.float32)
-                final_values = agent.critic(agent.obs_norm(final_states)).view(-1).numpy()
-                for (t, i, _), v in zip(truncated_final, final_values):
+                for (t, i, _), v in zip(truncated_final, value_of(np.stack([o for _, _, o in truncated_final]))):
                     next_values[t, i] = v
             next_values[terms_buf] = 0.0
             # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
@@ -704,21 +653,19 @@ def train(args):
                 b_behavior_lp = gaussian_logprob(b_actions, b_agent_mean, std)
         # GAE (Schulman et al.), as in PPO
         advantages, returns = compute_gae(rewards_buf, values, next_values, dones_buf, args.gamma, args.gae_lambda)
-        b_advantages = torch.from_numpy(advantages.reshape(-1)).float()
-        b_returns = torch.from_numpy(returns.reshape(-1)).float()
-        b_values = torch.from_numpy(values.reshape(-1)).float()
+        b_advantages, b_returns, b_values = (to_device(x.reshape(-1)) for x in (advantages, returns, values))
 
         # Eq. 3.4's entropy S: a constant with a fixed std (no gradient); kept in the loss and logged
         entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
-        clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs and minibatches
+        clipped = torch.zeros(2, device=device)  # clipped samples drawn by [agent, MS], over all epochs and minibatches
         ms_loss, train_ms = None, ms is not None and len(ms_dataset) > 0
         epochs_run = 0
         if train_ms:
-            ms_states, ms_actions = ms_dataset.tensors()
+            ms_states, ms_actions = (x.to(device) for x in ms_dataset.tensors())
             ms_nstates = agent.obs_norm(ms_states)
         for epoch in range(args.update_epochs):
             perm = torch.randperm(batch_size)
-            epoch_ratio = torch.empty(batch_size)
+            epoch_ratio = torch.empty(batch_size, device=device)
             for start in range(0, batch_size, minibatch_size):
                 idx = perm[start:start + minibatch_size]
                 mb_nobs, mb_values = b_nobs[idx], b_values[idx]
@@ -786,14 +733,11 @@ def train(args):
                "approx_kl": approx_kl.item(), "sps": sps}
         progress_csv.writerow(row)
         progress_file.flush()
-        for key, value in row.items():
-            if key not in ("global_step", "episodic_return") and value != "":
-                group = "losses" if key in ("policy_loss", "value_loss", "entropy", "approx_kl", "penalty") else (
-                    "ms" if key.startswith("ms_") else "charts")
-                writer.add_scalar(f"{group}/{key}", value, global_step)
-        writer.add_scalar("charts/learning_rate", lr, global_step)
-        if threshold is not None:
-            writer.add_scalar("ms/threshold", threshold, global_step)
+        tags = {"learning_rate": lr, "ms_threshold": threshold, **row}
+        for key, value in tags.items():  # CleanRL's groups: charts/, losses/; MS's own: ms/
+            group = "ms" if key.startswith("ms_") else "charts" if key in ("std", "sps", "learning_rate") else "losses"
+            if key not in ("global_step", "episodic_return") and value not in ("", None):
+                writer.add_scalar(f"{group}/{key.removeprefix('ms_')}", value, global_step)
         if args.save_best and recent_returns and np.mean(recent_returns) > best_avg_return:
             best_avg_return = float(np.mean(recent_returns))
             save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args, spaces)
@@ -806,7 +750,8 @@ def train(args):
     for env in envs:
         env.close()
     summary = {
-        "env_id": args.env_id, "exp_name": args.exp_name, "seed": args.seed, "total_timesteps": args.total_timesteps, "global_step": global_step,
+        "env_id": args.env_id, "exp_name": args.exp_name, "seed": args.seed, "total_timesteps": args.total_timesteps,
+        "global_step": global_step,
         "ms_enabled": args.ms, "ms_p": args.ms_p, "behavior_logprob": args.behavior_logprob,
         "ms_threshold_mode": args.ms_threshold_mode, "ms_threshold": None if threshold is None else float(threshold),
         "ms_active_from_step": ms_active_from, "ms_dataset_pairs": len(ms_dataset),
@@ -826,7 +771,7 @@ def train(args):
     if interrupted:
         print(f"interrupted: saved agent.pt and summary.json in {run_dir}", file=sys.stderr)
     elif args.eval_episodes:
-        summary["eval"] = run_evaluation(agent, args, args.env_id, spaces, run_dir)
+        summary["eval"] = run_evaluation(agent.cpu(), args, args.env_id, spaces, run_dir)
     return summary
 
 
