@@ -360,6 +360,10 @@ def check_args(args):
     for name in positive:
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name, low, high in (("learning_rate", 0, math.inf), ("gamma", 0, 1), ("gae_lambda", 0, 1), ("clip_coef", 0, math.inf)):
+        value = getattr(args, name)
+        if not (low < value <= high or (name == "gae_lambda" and value == 0)):
+            raise UsageError(f"--{name.replace('_', '-')} must lie in {'[' if name == 'gae_lambda' else '('}{low}, {high}], got {value}")
     if not 0.0 <= args.ms_p <= 1.0:
         raise UsageError(f"--ms-p is a probability, in [0, 1]; got {args.ms_p}")
     if not 0.0 <= args.ms_threshold_factor < 1.0:
@@ -517,7 +521,10 @@ def train(args):
     num_iterations = args.total_timesteps // batch_size
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
-    os.makedirs(run_dir, exist_ok=True)
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir")
     if args.track:
         import wandb
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,

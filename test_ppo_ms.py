@@ -308,6 +308,8 @@ BAD_INPUT = [
     (["--total-timesteps", "-5"], "--total-timesteps"),
     (["--env-id", "Pendulum-v1"], "--ppo-best-return"),
     (["--eval-episodes", "0"], "--eval-episodes"),
+    (["--gamma", "1.5"], "--gamma"),
+    (["--no-ms", "--output-dir", "/proc/no/such/dir"], "--output-dir"),
     (["--eval-only"], "--checkpoint"),
     (["--eval-only", "--checkpoint", "/no/such/agent.pt"], "does not exist"),
 ]
@@ -316,7 +318,7 @@ BAD_INPUT = [
 @pytest.mark.parametrize("flags,words", BAD_INPUT)
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
     with pytest.raises(SystemExit) as exit_info:
-        ppo_ms.main([*flags, "--output-dir", str(tmp_path)])
+        ppo_ms.main(["--output-dir", str(tmp_path), *flags])
     assert exit_info.value.code == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last.startswith("error:") and words in last
