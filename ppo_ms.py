@@ -316,11 +316,13 @@ class RewardScaler:
         self.mean, self.var, self.count = 0.0, 1.0, 1e-4
 
     def __call__(self, rewards, dones):
-        self.ret = self.ret * self.gamma + rewards
-        self.mean, self.var, self.count = merge_moments(  # Python floats: numpy scalars are slow here
-            self.mean, self.var, self.count, float(self.ret.mean()), float(self.ret.var()), len(self.ret))
-        self.ret[dones] = 0.0
-        return np.clip(rewards / np.sqrt(self.var + 1e-8), -10.0, 10.0)
+        ret, n = self.ret * self.gamma + rewards, len(rewards)
+        batch_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
+        batch_var = float(((ret - batch_mean) ** 2).sum()) / n
+        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, batch_mean, batch_var, n)
+        ret[dones] = 0.0
+        self.ret = ret
+        return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
 
 
 def to_env_action(policy_action, low, high):
