@@ -219,6 +219,18 @@ class Agent(nn.Module):
         return self.actor_mean(self.obs_norm(raw_obs))
 
 
+def clip_grad_norms_(nets, max_norm):
+    """nn.utils.clip_grad_norm_ on each net, in one pass: the same arithmetic with a fraction of the
+    calls (measured: a third of an MS gradient step went to two clip_grad_norm_ calls)."""
+    grads = [[p.grad for p in net.parameters()] for net in nets]
+    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
+    start = 0
+    for net_grads in grads:
+        total_norm = torch.linalg.vector_norm(torch.stack(norms[start:start + len(net_grads)]), 2.0)
+        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
+        start += len(net_grads)
+
+
 def numpy_policy(actor, obs_norm):
     """A numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed: on one small
     state numpy's calls cost a fraction of torch's. Same maths; float rounding may differ (1e-7)."""
@@ -547,9 +559,9 @@ def train(args):
     envs, next_obs = make_envs(args.env_id, N, args.seed)
     agent = Agent(obs_dim, act_dim, args.norm_obs).to(device)
     ms = make_ms(obs_dim, act_dim, ms_rng).to(device) if args.ms else None
-    # One Adam, MS's parameters in a group of their own (Adam acts per parameter: the same as two Adams)
-    param_groups = [{"params": list(agent.parameters())}] + ([{"params": list(ms.parameters())}] if ms else [])
-    optimizer = torch.optim.Adam(param_groups, lr=args.learning_rate, eps=1e-5, fused=True)
+    # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
+    params = list(agent.parameters()) + (list(ms.parameters()) if ms else [])
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
     ms_dataset = MSDataset(args.ms_dataset_size, N)
     reward_scaler = RewardScaler(N, args.gamma) if args.norm_reward else None
 
@@ -702,9 +714,7 @@ def train(args):
                     loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
                 optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                if train_ms:
-                    nn.utils.clip_grad_norm_(ms.parameters(), args.max_grad_norm)
+                clip_grad_norms_([agent, ms] if train_ms else [agent], args.max_grad_norm)
                 optimizer.step()
                 epoch_ratio[idx] = ratio.detach()
             # Table 4: clipped samples (|ratio - 1| > eps) by source; CleanRL's approximate KL
