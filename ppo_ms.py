@@ -31,13 +31,14 @@ import torch.nn as nn
 import tyro
 
 # PPO's best training episode return per paper env (Eq. 5.1's PPO_BestReturn), used when neither
-# --ms-threshold, --ppo-best-return nor dynamic mode is given. Measured by this script's own
-# `--no-ms` runs (default flags, seed 1, 2026-12-14, budget in the README's "Threshold table").
+# --ms-threshold, --ppo-best-return nor dynamic mode is given. Measured by this script's own `--no-ms`
+# runs: default flags, 500k steps (half the default budget: what fitted the first session), the best
+# episode over seeds 1-3, 2026-12-14 (runs of run_all.sh; README, "Results"). v5 envs are not listed.
 REFERENCE_BEST_RETURNS = {
-    "Hopper-v4": None,
-    "HalfCheetah-v4": None,
-    "Ant-v4": None,
-    "BipedalWalker-v3": None,
+    "Hopper-v4": 3164.9,
+    "HalfCheetah-v4": 2541.7,
+    "Ant-v4": 264.6,
+    "BipedalWalker-v3": 271.4,
 }
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}
