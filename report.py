@@ -65,8 +65,13 @@ def groups_of(runs):
     return out
 
 
+NAMES = {"ppo": "PPO", "ppo_ms": "PPO_MS", "ppo_ms_selected": "PPO_MS selected", "ppo_ms_dynamic": "PPO_MS dynamic",
+         "ppo_weak": "PPO weak base", "ppo_ms_weak": "PPO_MS weak base"}
+PAPER_METHODS = ("ppo", "ppo_ms")  # the paper's figures; the study's questions get a figure of their own
+
+
 def label(exp_name, preset):
-    name = {"ppo": "PPO", "ppo_ms": "PPO_MS"}.get(exp_name, exp_name)
+    name = NAMES.get(exp_name, exp_name)
     return name if preset == "standard" else f"{name} ({preset})"
 
 
@@ -129,11 +134,16 @@ def write_report(runs, out_dir):
     os.makedirs(out_dir, exist_ok=True)
     groups = groups_of(runs)
     plot_per_env(groups, os.path.join(out_dir, "curves.png"), "Training return (mean over seeds, band: min-max; Fig. 4, 7-8)",
-                 "episodic return", key="episodic_return", which=lambda n: not n.startswith("ppo_ms_f"))
+                 "episodic return", key="episodic_return", which=lambda n: n in PAPER_METHODS)
     plot_per_env(groups, os.path.join(out_dir, "violins.png"), "Noisy test of the trained agents (Fig. 5)",
-                 "episode return", violin=True, which=lambda n: not n.startswith("ppo_ms_f"))
+                 "episode return", violin=True, which=lambda n: n in PAPER_METHODS)
     plot_per_env(groups, os.path.join(out_dir, "penalty.png"), "Penalty of Eq. 4.5 (Fig. 6)", "mean squared error",
-                 key="penalty", which=lambda n: n.startswith("ppo_ms") and not n.startswith("ppo_ms_f"))
+                 key="penalty", which=lambda n: n == "ppo_ms")
+    question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
+    plot_per_env({k: g for k, g in groups.items() if k[0] in question_envs and k[2] == "standard"},
+                 os.path.join(out_dir, "questions.png"), "The study's questions: log-prob reading, threshold source, "
+                 "weak base (mean over seeds, band: min-max)", "episodic return", key="episodic_return",
+                 which=lambda n: n in NAMES)
     lines = ["# Results", "", f"{len(runs)} finished runs. Final average return = mean of the last 10 training episodes; "
              "IQM and 95% bootstrap CI over seeds.", "",
              "## Table 2: final average training return", "",
@@ -165,6 +175,21 @@ def write_report(runs, out_dir):
         active = ", ".join(str(r["ms_active_from_step"]) for r in g)
         lines.append(f"| {env} | {label(name, preset)} | {100 * ms_sample:.2f}% | {100 * (1 - ms_sample):.2f}% | "
                      f"{100 * ms_clip:.2f}% | {100 * (1 - ms_clip):.2f}% | {active} |")
+    if question_envs:
+        lines += ["", "## The study's questions", "",
+                  "mixture vs selected (Eq. 4.3's reading), fixed vs dynamic threshold, default vs weak PPO base.", "",
+                  "| env | variant | seeds | final return IQM | 95% CI | noisy-test mean | MS sampled | MS share of clipped |",
+                  "|-|-|-|-|-|-|-|-|"]
+        for (env, name, preset), g in groups.items():
+            if env not in question_envs or name not in NAMES or preset != "standard":
+                continue
+            iqm, ci = iqm_ci([r["final_avg_return"] for r in g])
+            x = [v for r in g for v in r["eval_returns"]]
+            ms = name.startswith("ppo_ms")
+            lines.append(f"| {env} | {label(name, preset)} | {len(g)} | {iqm:.1f} | "
+                         f"{'n/a' if ci is None else f'[{ci[0]:.1f}, {ci[1]:.1f}]'} | {fmt(np.mean(x) if x else None)} | "
+                         f"{fmt(100 * np.mean([r['ms_sample_fraction'] for r in g]) if ms else None, 2)}{'%' if ms else ''} | "
+                         f"{fmt(100 * np.mean([r['ms_clip_share'] for r in g]) if ms else None, 2)}{'%' if ms else ''} |")
     sweep = {(env, float(name[len("ppo_ms_f"):])): g for (env, name, _), g in groups.items() if name.startswith("ppo_ms_f")}
     if sweep:
         import matplotlib
