@@ -514,3 +514,17 @@ def test_report_tables_match_direct_computation(tmp_path):
     for name in ("curves.png", "violins.png", "penalty.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     assert report.best_return(report.load_runs(str(tmp_path / "runs")), "Hopper-v4", "standard", "ppo") == 100.0
+
+
+def test_report_questions_table(tmp_path):
+    import report
+    for method, finals in (("ppo", [1.0, 2.0]), ("ppo_ms", [3.0, 4.0]), ("ppo_ms_dynamic", [5.0, 7.0])):
+        for seed, final in enumerate(finals, start=1):
+            write_fake_run(tmp_path / "runs", "Hopper-v4", method, seed, final, [final], [final, final + 2])
+    lines = report.write_report(report.load_runs(str(tmp_path / "runs")), str(tmp_path / "out"))
+    start = lines.index("## The study's questions")
+    rows = [l for l in lines[start:] if l.startswith("| Hopper-v4 |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["PPO", "PPO_MS", "PPO_MS dynamic"]
+    dynamic = rows[2].split("|")
+    assert float(dynamic[4]) == 6.0 and float(dynamic[6]) == 7.0 and dynamic[7].strip() == "7.50%"
+    assert (tmp_path / "out" / "questions.png").stat().st_size > 0
