@@ -11,8 +11,11 @@ Training is timed over iterations 2-4: a run of 4 iterations minus the same run 
 same first iteration) stopped after 1, which leaves out start-up and warm-up.
 """
 import argparse
+import contextlib
+import io
 import tempfile
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -36,7 +39,8 @@ def train_times(env_id, iterations, threads, **flags):
     with tempfile.TemporaryDirectory() as tmp:
         args = ppo_ms.Args(env_id=env_id, total_timesteps=2048 * iterations, progress=False, eval_episodes=0,
                            output_dir=tmp, run_name="bench", torch_threads=threads, **flags)
-        s = ppo_ms.train(args)
+        with contextlib.redirect_stdout(io.StringIO()):  # the trainer's own summary line
+            s = ppo_ms.train(args)
     return s["time_rollout_s"], s["time_update_s"]
 
 
@@ -54,6 +58,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--torch-threads", type=int, default=1)
     a = parser.parse_args()
+    warnings.filterwarnings("ignore", category=DeprecationWarning)  # gymnasium: "v4 is out of date"
     torch.set_num_threads(a.torch_threads)
     configs = {"raw": lambda env: (raw_sps(env, 3 * 2048), None, None),
                "ppo": lambda env: timed_config(env, a.torch_threads, ms=False),

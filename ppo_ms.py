@@ -614,18 +614,18 @@ def train(args):
             # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps
             action = mean + std * noise[step]
             actions_buf[step] = action
-            policy_action, raw_obs = np.clip(action, -1.0, 1.0), next_obs
+            policy_action, raw_obs = np.minimum(np.maximum(action, -1.0), 1.0), next_obs  # np.clip, faster
             next_obs, reward, term, trunc, final_obs = step_envs(envs, to_env_action(policy_action, low, high))
             done = term | trunc
             rewards_buf[step] = reward_scaler(reward, done) if reward_scaler else reward
             terms_buf[step], dones_buf[step] = term, done
-            # truncated (time limit): keep the final state to bootstrap its value; terminated: no bootstrap
-            truncated_final.extend((step, i, o) for i, o in final_obs.items() if trunc[i] and not term[i])
+            if final_obs:  # truncated (time limit): keep the final state to bootstrap its value; not on termination
+                truncated_final.extend((step, i, o) for i, o in final_obs.items() if trunc[i] and not term[i])
             ep_return += reward
             ep_length += 1
             if ms is not None:
                 ms_dataset.record(raw_obs, policy_action)
-            for i in np.flatnonzero(done):
+            for i in np.flatnonzero(done) if final_obs else ():  # final_obs: the envs whose episode ended
                 episodes += 1
                 best_return = max(best_return, ep_return[i])
                 recent_returns.append(ep_return[i])
@@ -700,10 +700,11 @@ def train(args):
                 # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
                 pg_loss, ratio = clipped_policy_loss(new_logprob, b_behavior_lp[idx], mb_advantages, args.clip_coef)
                 # Eq. 3.5: value loss (clipped around the old value, as CleanRL does)
-                v_loss = (new_value - b_returns[idx]) ** 2
+                mb_returns = b_returns[idx]
+                v_loss = (new_value - mb_returns) ** 2
                 if args.clip_vloss:
                     v_clipped = mb_values + (new_value - mb_values).clamp(-args.clip_coef, args.clip_coef)
-                    v_loss = torch.max(v_loss, (v_clipped - b_returns[idx]) ** 2)
+                    v_loss = torch.max(v_loss, (v_clipped - mb_returns) ** 2)
                 v_loss = 0.5 * v_loss.mean()
                 # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
                 loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
