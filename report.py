@@ -164,16 +164,21 @@ def write_report(runs, out_dir):
         paper = PAPER_TABLE3_MEAN.get(env, (None, None))[1 if name == "ppo_ms" else 0] if name in ("ppo", "ppo_ms") and preset == "standard" else None
         lines.append(f"| {env} | {label(name, preset)} | {len(x)} | {','.join(noise)} | {x.mean():.1f} | {x.std():.1f} | "
                      f"{np.median(x):.1f} | {x.max():.1f} | {x.min():.1f} | {fmt(paper, 2)} |")
-    lines += ["", "## Table 4: sampling and clipping shares (after MS activated; mean over seeds)", "",
+    lines += ["", "## Table 4: sampling and clipping shares (after MS activated; mean over the seeds where it did)", "",
               "| env | method | MS sampled | agent sampled | MS share of clipped | agent share of clipped | MS active from step (per seed) |",
               "|-|-|-|-|-|-|-|"]
     for (env, name, preset), g in groups.items():
         if not name.startswith("ppo_ms"):
             continue
-        ms_sample = np.mean([r["ms_sample_fraction"] for r in g])
-        ms_clip = np.mean([r["ms_clip_share"] for r in g])
+        active_runs = [r for r in g if r["ms_active_from_step"] is not None]
         active = ", ".join(str(r["ms_active_from_step"]) for r in g)
-        lines.append(f"| {env} | {label(name, preset)} | {100 * ms_sample:.2f}% | {100 * (1 - ms_sample):.2f}% | "
+        if not active_runs:
+            lines.append(f"| {env} | {label(name, preset)} | MS never active | | | | {active} |")
+            continue
+        ms_sample = np.mean([r["ms_sample_fraction"] for r in active_runs])
+        ms_clip = np.mean([r["ms_clip_share"] for r in active_runs])
+        lines.append(f"| {env} | {label(name, preset)} ({len(active_runs)} of {len(g)} seeds active) | "
+                     f"{100 * ms_sample:.2f}% | {100 * (1 - ms_sample):.2f}% | "
                      f"{100 * ms_clip:.2f}% | {100 * (1 - ms_clip):.2f}% | {active} |")
     if question_envs:
         lines += ["", "## The study's questions", "",

@@ -508,7 +508,7 @@ def test_report_tables_match_direct_computation(tmp_path):
     table3 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS | 20 |")][0].split("|")
     x = np.array(evals["ppo_ms"])
     assert [float(v) for v in table3[5:10]] == pytest.approx([x.mean(), x.std(), np.median(x), x.max(), x.min()], abs=0.05)
-    table4 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS |") and "%" in l][0]
+    table4 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS (4 of 4 seeds active) |")][0]
     assert "12.50%" in table4 and "87.50%" in table4 and "25.00%" in table4  # mean of 0.05..0.20; 0.1..0.4
     assert "1000, 2000, 3000, 4000" in table4 and "paper" in text
     for name in ("curves.png", "violins.png", "penalty.png"):
