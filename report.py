@@ -116,8 +116,11 @@ def plot_per_env(groups, path, title, ylabel, key=None, which=lambda name: True,
             for lab, g in members:
                 band = mean_band(g, key)
                 if band:
-                    ax.plot(band[0], band[1], label=f"{lab} ({len(g)} seeds)")
+                    line, = ax.plot(band[0], band[1], label=f"{lab} ({len(g)} seeds)")
                     ax.fill_between(band[0], band[2], band[3], alpha=0.2)
+                    starts = [r["ms_active_from_step"] for r in g if r.get("ms_active_from_step") is not None]
+                    if starts:  # when MS first drew actions in any seed
+                        ax.axvline(min(starts), color=line.get_color(), linestyle=":", linewidth=1)
             ax.set_xlabel("environment steps")
             ax.legend(fontsize=8)
         ax.set_title(env)
@@ -133,7 +136,7 @@ def plot_per_env(groups, path, title, ylabel, key=None, which=lambda name: True,
 def write_report(runs, out_dir):
     os.makedirs(out_dir, exist_ok=True)
     groups = groups_of(runs)
-    plot_per_env(groups, os.path.join(out_dir, "curves.png"), "Training return (mean over seeds, band: min-max; Fig. 4, 7-8)",
+    plot_per_env(groups, os.path.join(out_dir, "curves.png"), "Training return (mean over seeds, band: min-max, dotted: MS first active; Fig. 4, 7-8)",
                  "episodic return", key="episodic_return", which=lambda n: n in PAPER_METHODS)
     plot_per_env(groups, os.path.join(out_dir, "violins.png"), "Noisy test of the trained agents (Fig. 5)",
                  "episode return", violin=True, which=lambda n: n in PAPER_METHODS)
