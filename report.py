@@ -150,12 +150,17 @@ def write_report(runs, out_dir):
     lines = ["# Results", "", f"{len(runs)} finished runs. Final average return = mean of the last 10 training episodes; "
              "IQM and 95% bootstrap CI over seeds.", "",
              "## Table 2: final average training return", "",
-             "| env | method | seeds | steps | IQM | 95% CI | paper |", "|-|-|-|-|-|-|-|"]
+             "PPO_MS runs equal PPO's of the same seed bit for bit until MS activates, so the last column pairs them.", "",
+             "| env | method | seeds | steps | IQM | 95% CI | paper | minus PPO, per seed |", "|-|-|-|-|-|-|-|-|"]
     for (env, name, preset), g in groups.items():
         iqm, ci = iqm_ci([r["final_avg_return"] for r in g if r["final_avg_return"] is not None])
         paper = PAPER_TABLE2.get(env, (None, None))[1 if name == "ppo_ms" else 0] if name in ("ppo", "ppo_ms") and preset == "standard" else None
         ci_text = "n/a" if ci is None else f"[{ci[0]:.1f}, {ci[1]:.1f}]"
-        lines.append(f"| {env} | {label(name, preset)} | {len(g)} | {g[0]['global_step']} | {iqm:.1f} | {ci_text} | {fmt(paper, 2)} |")
+        base = {r["seed"]: r["final_avg_return"] for r in groups.get((env, "ppo_weak" if name.endswith("_weak") else "ppo", preset), [])}
+        paired = ", ".join(f"{r['final_avg_return'] - base[r['seed']]:+.1f}" for r in g
+                           if name.startswith("ppo_ms") and r["seed"] in base)
+        lines.append(f"| {env} | {label(name, preset)} | {len(g)} | {g[0]['global_step']} | {iqm:.1f} | {ci_text} | "
+                     f"{fmt(paper, 2)} | {paired} |")
     lines += ["", "## Table 3: noisy test (all seeds' episodes pooled)", "",
               "| env | method | episodes | noise | mean | std | median | max | min | paper mean |", "|-|-|-|-|-|-|-|-|-|-|"]
     for (env, name, preset), g in groups.items():

@@ -503,6 +503,7 @@ def test_report_tables_match_direct_computation(tmp_path):
     assert float(ppo_row.split("|")[5]) == pytest.approx(25.0)  # IQM of 10, 20, 30, 100: mean of 20 and 30
     assert float(ms_row.split("|")[5]) == pytest.approx(sps.trim_mean(finals["ppo_ms"], 0.25))
     assert float(ppo_row.split("|")[7]) == 1450.77 and float(ms_row.split("|")[7]) == 2270.31  # the paper's
+    assert ms_row.split("|")[8].strip() == "+5.0, -5.0, +15.0, -55.0"  # PPO_MS minus PPO, seed by seed
     low, high = (float(x) for x in ppo_row.split("|")[6].strip(" []").split(","))
     assert 10.0 <= low <= 25.0 <= high <= 100.0
     table3 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS | 20 |")][0].split("|")
