@@ -190,19 +190,21 @@ def write_report(runs, out_dir):
                      f"{100 * ms_clip:.2f}% | {100 * (1 - ms_clip):.2f}% | {active} |")
     if question_envs:
         lines += ["", "## The study's questions", "",
-                  "mixture vs selected (Eq. 4.3's reading), fixed vs dynamic threshold, default vs weak PPO base.", "",
-                  "| env | variant | seeds | final return IQM | 95% CI | noisy-test mean | MS sampled | MS share of clipped |",
+                  "mixture vs selected (Eq. 4.3's reading), fixed vs dynamic threshold, default vs weak PPO base. "
+                  "*: over the seeds where MS activated.", "",
+                  "| env | variant | seeds | final return IQM | 95% CI | noisy-test mean | MS sampled* | MS share of clipped* |",
                   "|-|-|-|-|-|-|-|-|"]
         for (env, name, preset), g in groups.items():
             if env not in question_envs or name not in NAMES or preset != "standard":
                 continue
             iqm, ci = iqm_ci([r["final_avg_return"] for r in g])
             x = [v for r in g for v in r["eval_returns"]]
-            ms = name.startswith("ppo_ms")
+            ms = name.startswith("ppo_ms") and any(r["ms_active_from_step"] is not None for r in g)
+            g_active = [r for r in g if r["ms_active_from_step"] is not None]  # shares: as in Table 4
             lines.append(f"| {env} | {label(name, preset)} | {len(g)} | {iqm:.1f} | "
                          f"{'n/a' if ci is None else f'[{ci[0]:.1f}, {ci[1]:.1f}]'} | {fmt(np.mean(x) if x else None)} | "
-                         f"{fmt(100 * np.mean([r['ms_sample_fraction'] for r in g]) if ms else None, 2)}{'%' if ms else ''} | "
-                         f"{fmt(100 * np.mean([r['ms_clip_share'] for r in g]) if ms else None, 2)}{'%' if ms else ''} |")
+                         f"{fmt(100 * np.mean([r['ms_sample_fraction'] for r in g_active]) if ms else None, 2)}{'%' if ms else ''} | "
+                         f"{fmt(100 * np.mean([r['ms_clip_share'] for r in g_active]) if ms else None, 2)}{'%' if ms else ''} |")
     sweep = {(env, float(name[len("ppo_ms_f"):])): g for (env, name, _), g in groups.items() if name.startswith("ppo_ms_f")}
     if sweep:
         import matplotlib
