@@ -138,14 +138,13 @@ def write_report(runs, out_dir):
     groups = groups_of(runs)
     plot_per_env(groups, os.path.join(out_dir, "curves.png"), "Training return (mean over seeds, band: min-max, dotted: MS first active; Fig. 4, 7-8)",
                  "episodic return", key="episodic_return", which=lambda n: n in PAPER_METHODS)
-    plot_per_env(groups, os.path.join(out_dir, "violins.png"), "Noisy test of the trained agents (Fig. 5)",
+    plot_per_env(groups, os.path.join(out_dir, "violins.png"), "Noisy test of the trained agents, MS dropped, mean action (Fig. 5)",
                  "episode return", violin=True, which=lambda n: n in PAPER_METHODS)
     plot_per_env(groups, os.path.join(out_dir, "penalty.png"), "Penalty of Eq. 4.5 (Fig. 6)", "mean squared error",
                  key="penalty", which=lambda n: n == "ppo_ms")
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
     plot_per_env({k: g for k, g in groups.items() if k[0] in question_envs and k[2] == "standard"},
-                 os.path.join(out_dir, "questions.png"), "The study's questions: log-prob reading, threshold source, "
-                 "weak base (mean over seeds, band: min-max)", "episodic return", key="episodic_return",
+                 os.path.join(out_dir, "questions.png"), "The study's questions (mean over seeds,\nband: min-max, dotted: MS first active)", "episodic return", key="episodic_return",
                  which=lambda n: n in NAMES)
     lines = ["# Results", "", f"{len(runs)} finished runs. Final average return = mean of the last 10 training episodes; "
              "IQM and 95% bootstrap CI over seeds.", "",
