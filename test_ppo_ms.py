@@ -20,6 +20,7 @@ import ppo_ms
 from ppo_ms import (STD_PRESETS, Args, MSDataset, behavior_logprob, clipped_policy_loss, compute_gae,
                     gaussian_logprob, make_mlp, perturb_state, std_schedule, threshold_ms)
 
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # gymnasium: "v4 is out of date"
 HERE = os.path.dirname(os.path.abspath(__file__))
 # A few iterations of 2 envs x 64 steps: seconds per run, episodes spanning rollouts
 TINY = dict(env_id="Hopper-v4", num_envs=2, num_steps=64, num_minibatches=4, update_epochs=2,
