@@ -1,27 +1,29 @@
 """PPO with Model-Support (PPO_MS), in one file.
 
 Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support".
-PPO (CleanRL's continuous-action machinery) plus Model-Support: a supervised copy of the actor,
-trained by MSE on the state-action pairs of high-return episodes (Dataset_MS, Eq. 4.1), that
-draws a share 1 - p of the rollout's actions (the mixture behaviour policy, Eq. 4.2). The
-clipped objective uses the ratio against that behaviour policy (Eq. 4.3-4.4). Both policies
-sample with one fixed, decaying std (Table 1, Fig. 2). After training MS is dropped and the
-agent is tested with its mean action on noisy states (Sec. 7).
+PPO (CleanRL's continuous-action machinery) plus Model-Support (MS): a supervised copy of the actor,
+trained by MSE on the state-action pairs of high-return episodes (Dataset_MS, Eq. 4.1), that draws a
+share 1 - p of the rollout's actions (the mixture behaviour policy, Eq. 4.2). The clipped objective
+uses the ratio against that behaviour policy (Eq. 4.3-4.4). Both policies sample with one fixed,
+decaying std (Table 1, Fig. 2). After training MS is dropped and the agent is tested with its mean
+action on noisy states (Sec. 7). "detail N" in a comment: the README's Implementation details, N.
 
     python ppo_ms.py --env-id Ant-v4 --ms-threshold-factor 0.8    # PPO_MS
     python ppo_ms.py --env-id Ant-v4 --no-ms                      # plain PPO, same seed
     python ppo_ms.py --eval-only --checkpoint runs/<run>/agent.pt --eval-episodes 500
 """
 import csv
+import hashlib
 import json
 import math
 import os
 import random
 import signal
+import subprocess
 import sys
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -30,19 +32,13 @@ import torch
 import torch.nn as nn
 import tyro
 
-# PPO's best training episode return per paper env (Eq. 5.1's PPO_BestReturn), used when neither
-# --ms-threshold, --ppo-best-return nor dynamic mode is given. Measured by this script's own `--no-ms`
-# runs: default flags, 500k steps (half the default budget: what fitted the first session), the best
-# episode over seeds 1-3, 2026-12-14 (runs of run_all.sh; README, "Results"). v5 envs are not listed.
-REFERENCE_BEST_RETURNS = {
-    "Hopper-v4": 3164.9,
-    "HalfCheetah-v4": 2541.7,
-    "Ant-v4": 264.6,
-    "BipedalWalker-v3": 271.4,
-}
+# Eq. 5.1's PPO_BestReturn per paper env when neither --ms-threshold, --ppo-best-return nor dynamic
+# mode is given: the best episode of this script's --no-ms runs (README, "The threshold table").
+REFERENCE_BEST_RETURNS = {"Hopper-v4": 3164.9, "HalfCheetah-v4": 2541.7, "Ant-v4": 264.6,
+                          "BipedalWalker-v3": 271.4}
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}
-MS_SEED_OFFSET = 1_000_003  # MS's own generator: seed + this (DESIGN.md, section 2)
+MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)
 
 
 @dataclass
@@ -50,7 +46,7 @@ class Args:
     exp_name: str = "ppo_ms"  # the name of this experiment (part of the default run name)
     seed: int = 1  # seed of torch, numpy, the envs; MS uses its own generator seeded from it
     torch_deterministic: bool = True  # torch.backends.cudnn.deterministic
-    cuda: bool = False  # use CUDA when available (these 64-unit nets are faster on the CPU)
+    cuda: bool = False  # run the update on CUDA when available (64-unit nets are faster on the CPU)
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
     track: bool = False  # log to Weights and Biases (needs the wandb package)
     wandb_project_name: str = "ppo_ms"  # the wandb project
@@ -59,7 +55,7 @@ class Args:
     run_name: Optional[str] = None  # run folder name (default {env_id}__{exp_name}__{seed}__{unix time})
     progress: bool = True  # show a progress bar
 
-    env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: the checkpoint's)
+    env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: its checkpoint's)
     total_timesteps: int = 1_000_000  # total env steps of training (the paper uses 5M)
     learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
     num_envs: int = 1  # parallel envs
@@ -73,7 +69,7 @@ class Args:
     clip_coef: float = 0.2  # PPO clip epsilon (Eq. 3.2, 4.4)
     clip_vloss: bool = True  # clip the value loss as CleanRL does
     ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)
-    vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4)
+    vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4), on 0.5 * MSE: an effective 0.25 (detail 2)
     max_grad_norm: float = 0.5  # gradient-norm clip (agent and MS)
     target_kl: Optional[float] = None  # stop the epochs early past this approximate KL
     norm_obs: bool = True  # normalise observations by running statistics kept inside the model
@@ -90,18 +86,20 @@ class Args:
     ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
     ms_threshold: Optional[float] = None  # absolute threshold_MS (wins over everything else)
     ppo_best_return: Optional[float] = None  # PPO's best return for Eq. 5.1 (default: the built-in table)
-    ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far (Sec. 10)
+    ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far
     ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
-    behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawing policy's
+    behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawer's
     penalty_coef: float = 0.0  # weight of the penalty of Eq. 4.5 in the loss (0: logged only)
 
-    eval_episodes: int = 10  # noisy-test episodes after training (the paper uses 500)
-    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7 state noise; mixed: add or mul per step
+    eval_episodes: int = 10  # noisy-test episodes after training (the paper uses 500; 0: no test)
+    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7 noise; mixed: add or mul per step
     eval_seed: int = 12345  # seed of the test's envs and noise
     eval_envs: int = 8  # parallel envs of the test
     eval_only: bool = False  # only test the agent of --checkpoint
     checkpoint: Optional[str] = None  # agent.pt to test with --eval-only
     save_best: bool = False  # also keep agent_best.pt, the agent at its best average training return
+    capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
+    video_episodes: int = 3  # how many of the test's episodes --capture-video records
 
 
 class UsageError(Exception):
@@ -128,18 +126,45 @@ def gaussian_logprob(action, mean, std):
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
     """Eq. 4.2-4.3: log-density of the behaviour policy that drew `action`.
     mixture: log(p N(a; mu_agent) + (1 - p) N(a; mu_ms)); selected: the drawing policy's."""
-    agent_lp, ms_lp = gaussian_logprob(action, agent_mean, std), gaussian_logprob(action, ms_mean, std)
+    agent_lp = gaussian_logprob(action, agent_mean, std)
+    ms_lp = gaussian_logprob(action, ms_mean, std)
     if mode == "selected":
         return torch.where(use_agent, agent_lp, ms_lp)
-    log_p, log_1mp = (math.log(p) if p > 0 else -math.inf), (math.log1p(-p) if p < 1 else -math.inf)
+    log_p = math.log(p) if p > 0 else -math.inf
+    log_1mp = math.log1p(-p) if p < 1 else -math.inf
     return torch.logsumexp(torch.stack([agent_lp + log_p, ms_lp + log_1mp]), dim=0)
 
 
 def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
-    """Eq. 4.4 (Eq. 3.2 with the ratio of Eq. 4.3), as a loss to minimise. Returns (loss, ratio)."""
-    ratio = (logprob - behavior_lp).exp()
+    """Eq. 4.4 (Eq. 3.2 with the ratio of Eq. 4.3), as a loss to minimise. Returns (loss, log-ratio)."""
+    log_ratio = logprob - behavior_lp
+    ratio = log_ratio.exp()
     surrogate = torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages)
-    return -surrogate.mean(), ratio
+    return -surrogate.mean(), log_ratio
+
+
+def ratio_stats(log_ratio, ms_drawn, clip_coef):
+    """CleanRL's approximate KL, (r - 1) - log r, from the log-ratio (finite where r underflows), and
+    Table 4's clipped samples (|r - 1| > clip_coef) as [drawn by the agent, drawn by MS] (detail 9)."""
+    ratio = log_ratio.exp()
+    is_clipped = (ratio - 1).abs() > clip_coef
+    counts = torch.stack([(is_clipped & ~ms_drawn).sum(), (is_clipped & ms_drawn).sum()])
+    return ((ratio - 1) - log_ratio).mean(), counts
+
+
+def value_loss(new_value, old_value, returns, clip_coef, clip):
+    """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does."""
+    loss = (new_value - returns) ** 2
+    if clip:
+        clipped = old_value + (new_value - old_value).clamp(-clip_coef, clip_coef)
+        loss = torch.max(loss, (clipped - returns) ** 2)
+    return 0.5 * loss.mean()
+
+
+def penalty(actor_mean, actions, behavior_mean):
+    """Eq. 4.5: L^E, the MSE between the behaviour actions and the actor's mean actions; and its
+    std-free part, the mean squared gap between the actor's mean and the drawing policy's mean."""
+    return ((actor_mean - actions) ** 2).mean(), ((actor_mean - behavior_mean) ** 2).mean()
 
 
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
@@ -161,21 +186,23 @@ def perturb_state(state, rng, noise):
         return state
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
-    use_add = np.full((len(state), 1), noise == "add") if noise != "mixed" else rng.random((len(state), 1)) < 0.5
+    n = len(state)
+    use_add = rng.random((n, 1)) < 0.5 if noise == "mixed" else np.full((n, 1), noise == "add")
     return np.where(use_add, added, multiplied)
 
 
 def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
     """Running mean/var update from a batch's moments (Chan et al.); numpy or torch."""
-    delta, total = batch_mean - mean, count + batch_count
+    delta = batch_mean - mean
+    total = count + batch_count
     m2 = var * count + batch_var * batch_count + delta**2 * count * batch_count / total
     return mean + delta * batch_count / total, m2 / total, total
 
 
 # ----------------------------------------------------------------------------- networks
 class ObsNormalizer(nn.Module):
-    """Running mean/var of raw observations, inside the model (DESIGN.md, section 1): shared by
-    actor, critic and MS, updated once per iteration, frozen at evaluation, saved with the agent."""
+    """Running mean/var of raw observations inside the model, shared by actor, critic and MS, updated
+    once per iteration after the update, frozen at evaluation, saved with the agent (detail 3)."""
 
     def __init__(self, obs_dim, enabled=True):
         super().__init__()
@@ -185,8 +212,8 @@ class ObsNormalizer(nn.Module):
         self.register_buffer("count", torch.tensor(1e-4))
 
     def update(self, raw_obs):
-        self.mean, self.var, self.count = merge_moments(
-            self.mean, self.var, self.count, raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs))
+        moments = (raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs))
+        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *moments)
 
     def forward(self, raw_obs):
         if not self.enabled:
@@ -210,8 +237,12 @@ def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
 
 
 class Agent(nn.Module):
-    def __init__(self, obs_dim, act_dim, norm_obs=True):
+    """Sec. 4's actor-critic with its observation normaliser and the env's action bounds
+    (low = high = None: the env's bounds are the policy's [-1, 1])."""
+
+    def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None):
         super().__init__()
+        self.obs_dim, self.act_dim, self.low, self.high = obs_dim, act_dim, low, high
         self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
         self.critic = make_mlp(obs_dim, 1, 1.0, tanh_out=False)
         self.actor_mean = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True)
@@ -219,24 +250,30 @@ class Agent(nn.Module):
     def mean_action(self, raw_obs):
         return self.actor_mean(self.obs_norm(raw_obs))
 
-
-def clip_grad_norms_(nets, max_norm):
-    """nn.utils.clip_grad_norm_ on each net, in one pass: the same arithmetic with a fraction of the
-    calls (measured: a third of an MS gradient step went to two clip_grad_norm_ calls)."""
-    grads = [[p.grad for p in net.parameters()] for net in nets]
-    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
-    start = 0
-    for net_grads in grads:
-        total_norm = torch.linalg.vector_norm(torch.stack(norms[start:start + len(net_grads)]), 2.0)
-        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
-        start += len(net_grads)
+    @torch.no_grad()
+    def act(self, raw_obs):
+        """The env's action for raw observations ([obs_dim] or [N, obs_dim]): the mean action, the
+        normaliser frozen, clipped to [-1, 1] and rescaled to the env's bounds. Sec. 7's tester."""
+        mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).cpu().numpy()
+        return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)
 
 
+def make_ms(obs_dim, act_dim, generator):
+    """MS: the actor's architecture (Sec. 4), initialised from MS's own generator. nn.Linear's
+    default init draws from the global generator, so its state is restored afterwards."""
+    with torch.random.fork_rng(devices=[]):
+        return make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=generator)
+
+
+# ----------------------------------------------------------------------------- speed code, tested against torch
 def numpy_policy(actor, obs_norm):
     """A numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed: on one small
-    state numpy's calls cost a fraction of torch's. Same maths; float rounding may differ (1e-7)."""
+    state numpy's calls cost a fraction of torch's. It mirrors Linear-Tanh stacks and refuses others."""
+    kinds = [type(m) for m in actor]
+    if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
+        raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
     cpu = lambda t: t.detach().cpu().numpy().copy()
-    layers = [(cpu(m.weight).T.copy(), cpu(m.bias)) for m in actor if isinstance(m, nn.Linear)]
+    layers = [(cpu(m.weight).T.copy(), cpu(m.bias)) for m in actor[::2]]
     mean, scale = cpu(obs_norm.mean), cpu(1.0 / torch.sqrt(obs_norm.var + 1e-8))
 
     def mean_action(raw_obs):
@@ -247,21 +284,27 @@ def numpy_policy(actor, obs_norm):
     return mean_action
 
 
-def make_ms(obs_dim, act_dim, generator):
-    """MS: the actor's architecture (Sec. 4), initialised from MS's own generator. nn.Linear's
-    default init draws from the global generator, so its state is restored afterwards."""
-    with torch.random.fork_rng(devices=[]):
-        return make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=generator)
+def clip_grad_norms_(nets, max_norm):
+    """nn.utils.clip_grad_norm_ on each net, in one pass: the same arithmetic in a fraction of the calls."""
+    grads = [[p.grad for p in net.parameters()] for net in nets]
+    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
+    start = 0
+    for net_grads in grads:
+        total_norm = torch.linalg.vector_norm(torch.stack(norms[start:start + len(net_grads)]), 2.0)
+        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
+        start += len(net_grads)
 
 
 # ----------------------------------------------------------------------------- Dataset_MS
 class MSDataset:
-    """Dataset_MS (Alg. 1): whole episodes whose return reached threshold_MS, as (raw state,
-    action in [-1, 1]) pairs; FIFO over episodes, at most `max_pairs` pairs. It also keeps each
-    env's episode in progress, across rollouts, until it ends."""
+    """Dataset_MS (Alg. 1): whole episodes whose return reached threshold_MS, as (raw state, action
+    in [-1, 1]) pairs; FIFO over episodes, at most `max_pairs` pairs. It also keeps each env's
+    episode in progress, across rollouts, until it ends."""
 
     def __init__(self, max_pairs, num_envs):
-        self.max_pairs, self.episodes, self.num_pairs, self._cache = max_pairs, deque(), 0, None
+        self.max_pairs = max_pairs
+        self.episodes = deque()  # (return, states, actions), oldest first
+        self.num_pairs = 0
         self.current = [([], []) for _ in range(num_envs)]
 
     def __len__(self):
@@ -277,35 +320,26 @@ class MSDataset:
         """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
         states, actions = self.current[env_index]
         self.current[env_index] = ([], [])
-        if episode_return >= threshold:
-            self.add(np.array(states, np.float32), np.array(actions, np.float32), episode_return)
-
-    def add(self, states, actions, episode_return):
-        if len(states) > self.max_pairs:
+        if episode_return < threshold or len(states) > self.max_pairs:
             return
-        self.episodes.append((episode_return, states, actions))
+        self.episodes.append((episode_return, np.array(states, np.float32), np.array(actions, np.float32)))
         self.num_pairs += len(states)
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
-        self._cache = None
 
     def drop_below(self, threshold):
-        kept = deque(e for e in self.episodes if e[0] >= threshold)
-        if len(kept) < len(self.episodes):
-            self.episodes, self.num_pairs, self._cache = kept, sum(len(e[1]) for e in kept), None
+        self.episodes = deque(e for e in self.episodes if e[0] >= threshold)
+        self.num_pairs = sum(len(e[1]) for e in self.episodes)
 
     def tensors(self):
-        if self._cache is None:
-            self._cache = (torch.from_numpy(np.concatenate([e[1] for e in self.episodes])).float(),
-                           torch.from_numpy(np.concatenate([e[2] for e in self.episodes])).float())
-        return self._cache
+        """(states, actions) of every stored pair."""
+        return tuple(torch.from_numpy(np.concatenate([e[k] for e in self.episodes])) for k in (1, 2))
 
 
 # ----------------------------------------------------------------------------- envs
-def make_envs(env_id, num_envs, seed):
-    envs = [gym.make(env_id) for _ in range(num_envs)]
-    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    return envs, obs
+def make_envs(env_id, num_envs, seed, **make_kwargs):
+    envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
+    return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
 
 
 def step_envs(envs, env_actions):
@@ -315,14 +349,18 @@ def step_envs(envs, env_actions):
     for i, (env, action) in enumerate(zip(envs, env_actions)):
         o, r, term, trunc, _ = env.step(action)
         if term or trunc:
-            final_obs[i], (o, _) = o, env.reset()
-        obs.append(o), rewards.append(r), terminations.append(term), truncations.append(trunc)
+            final_obs[i] = o
+            o = env.reset()[0]
+        obs.append(o)
+        rewards.append(r)
+        terminations.append(term)
+        truncations.append(trunc)
     return np.stack(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
 
 
 class RewardScaler:
-    """CleanRL's reward normalisation: divide by the running std of the discounted return, clip
-    to +-10. Episode returns are recorded before it."""
+    """CleanRL's reward normalisation: divide by the running std of the discounted return (which
+    restarts at every episode end), clip to +-10. Episode returns are recorded before it."""
 
     def __init__(self, num_envs, gamma):
         self.gamma, self.ret = gamma, np.zeros(num_envs)
@@ -332,7 +370,8 @@ class RewardScaler:
         ret, n = self.ret * self.gamma + rewards, len(rewards)
         batch_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
         batch_var = float(((ret - batch_mean) ** 2).sum()) / n
-        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, batch_mean, batch_var, n)
+        moments = merge_moments(self.mean, self.var, self.count, batch_mean, batch_var, n)
+        self.mean, self.var, self.count = moments
         ret[dones] = 0.0
         self.ret = ret
         return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
@@ -340,16 +379,13 @@ class RewardScaler:
 
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
-    if low is None:
-        return policy_action
-    return low + (policy_action + 1.0) * 0.5 * (high - low)
+    return policy_action if low is None else low + (policy_action + 1.0) * 0.5 * (high - low)
 
 
 # ----------------------------------------------------------------------------- checks and files
 def std_params(args):
-    preset = STD_PRESETS[args.std_preset]
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
-    return tuple(p if g is None else g for g, p in zip(given, preset))
+    return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
 
 
 def spaces_of(env_id):
@@ -357,7 +393,7 @@ def spaces_of(env_id):
     try:
         env = gym.make(env_id)
     except Exception as e:  # gymnasium raises several types for ids and missing extras
-        raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); pass a gymnasium id such as Hopper-v4")
+        raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); pass an id such as Hopper-v4")
     act, obs = env.action_space, env.observation_space
     env.close()
     if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
@@ -369,20 +405,33 @@ def spaces_of(env_id):
     return obs.shape[0], act.shape[0], low, high
 
 
+# Every float flag must be finite; these must also lie in their interval
+INTERVALS = {"learning_rate": "(0, inf)", "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "clip_coef": "(0, inf)",
+             "ent_coef": "[0, inf)", "vf_coef": "[0, inf)", "max_grad_norm": "(0, inf)",
+             "target_kl": "(0, inf)", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)", "penalty_coef": "[0, inf)"}
+POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size",
+            "eval_envs", "torch_threads", "video_episodes"]
+
+
+def in_interval(value, interval):
+    low, high = (float(x) for x in interval[1:-1].split(","))
+    above = low <= value if interval[0] == "[" else low < value
+    return above and (value <= high if interval[-1] == "]" else value < high)
+
+
 def check_args(args):
-    positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
-                "ms_dataset_size", "eval_episodes", "eval_envs", "torch_threads"]
-    for name in positive:
+    flag = lambda name: "--" + name.replace("_", "-")
+    for f in fields(args):
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"{flag(f.name)} must be a finite number, got {value}")
+        if f.name in INTERVALS and value is not None and not in_interval(value, INTERVALS[f.name]):
+            raise UsageError(f"{flag(f.name)} must lie in {INTERVALS[f.name]}, got {value}")
+    for name in POSITIVE + ["eval_episodes"] * args.eval_only:
         if getattr(args, name) <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name, low, high in (("learning_rate", 0, math.inf), ("gamma", 0, 1), ("gae_lambda", 0, 1), ("clip_coef", 0, math.inf)):
-        value = getattr(args, name)
-        if not (low < value <= high or (name == "gae_lambda" and value == 0)):
-            raise UsageError(f"--{name.replace('_', '-')} must lie in {'[' if name == 'gae_lambda' else '('}{low}, {high}], got {value}")
-    if not 0.0 <= args.ms_p <= 1.0:
-        raise UsageError(f"--ms-p is a probability, in [0, 1]; got {args.ms_p}")
-    if not 0.0 <= args.ms_threshold_factor < 1.0:
-        raise UsageError(f"--ms-threshold-factor must lie in [0, 1) (Eq. 5.1); got {args.ms_threshold_factor}")
+            raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
+    if args.eval_episodes < 0:
+        raise UsageError(f"--eval-episodes must be >= 0 (0: no test), got {args.eval_episodes}")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
     if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
         raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
@@ -396,15 +445,25 @@ def check_args(args):
 
 def fixed_threshold(args):
     """Sec. 5.1: threshold_MS for the fixed mode, first match wins; None in dynamic mode."""
-    if args.ms_threshold is not None:
+    if args.ms_threshold is not None or args.ms_threshold_mode == "dynamic":
         return args.ms_threshold
-    if args.ms_threshold_mode == "dynamic":
-        return None
-    best = args.ppo_best_return if args.ppo_best_return is not None else REFERENCE_BEST_RETURNS.get(args.env_id)
+    best = REFERENCE_BEST_RETURNS.get(args.env_id) if args.ppo_best_return is None else args.ppo_best_return
     if best is None:
-        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R (from a --no-ms "
-                         "run's summary.json), --ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
+        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R (a --no-ms run's "
+                         "best_return), --ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
     return threshold_ms(best, args.ms_threshold_factor)
+
+
+def code_version():
+    """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
+    here = os.path.abspath(__file__)
+    try:
+        git = subprocess.run(["git", "-C", os.path.dirname(here), "rev-parse", "HEAD"], capture_output=True, text=True)
+        commit = git.stdout.strip() or None
+    except OSError:  # no git on this machine
+        commit = None
+    with open(here, "rb") as f:
+        return {"code_sha256": hashlib.sha256(f.read()).hexdigest(), "git_commit": commit}
 
 
 def atomic_save(write, path):
@@ -420,66 +479,56 @@ def save_json(obj, path):
     atomic_save(write, path)
 
 
-def save_agent(path, agent, ms, args, spaces):
-    obs_dim, act_dim, low, high = spaces
-    ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim}
-    if ms is not None:
-        ckpt["ms"] = ms.state_dict()
+def save_agent(path, agent, ms, args):
+    bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}
+    ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": agent.obs_dim,
+            "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {})}
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
 
 
 def load_agent(path):
-    """(agent, checkpoint dict) from an agent.pt, or a UsageError."""
+    """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"])
+        bounds = [None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high")]
+        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)
         agent.load_state_dict(ckpt["agent"])
     except Exception as e:
-        raise UsageError(f"cannot load checkpoint {path!r} ({type(e).__name__}: {e}); pass an agent.pt that ppo_ms.py wrote")
+        raise UsageError(f"cannot load checkpoint {path!r} ({type(e).__name__}: {e}); pass a ppo_ms.py agent.pt")
     return agent.eval(), ckpt
 
 
-class StopFlag:
-    """Ctrl-C (SIGINT) or SIGTERM: the run ends after the current env step and saves what it has.
-    A second signal acts as usual."""
-
-    def __init__(self):
-        self.requested = False
-        self.previous = {s: signal.signal(s, self) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def __call__(self, signum, frame):
-        self.requested = True
-        self.restore()
-
-    def restore(self):
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
-
-
-# ----------------------------------------------------------------------------- noisy testing
-def evaluate(agent, env_id, episodes, noise, seed, num_envs, low, high):
+# ----------------------------------------------------------------------------- noisy testing (Sec. 7)
+def evaluate(agent, env_id, episodes, noise, seed, num_envs, video_dir=None, video_episodes=0):
     """Sec. 7: MS dropped, the agent acts with its mean action (normaliser frozen) while `noise`
-    perturbs every raw state. Runs exactly `episodes` episodes; returns (returns, lengths)."""
+    perturbs every raw state. Runs exactly `episodes` episodes; returns (returns, lengths). With
+    `video_dir`, the first env's first `video_episodes` episodes are also saved there as mp4."""
     rng = np.random.default_rng(seed)
-    envs, obs = make_envs(env_id, min(num_envs, episodes), seed)
-    active, started = list(range(len(envs))), len(envs)
+    render = {"render_mode": "rgb_array"} if video_dir else {}
+    envs, obs = make_envs(env_id, min(num_envs, episodes), seed, **render)
+    active, started = list(range(len(envs))), len(envs)  # the envs still running an episode
     ep_return, ep_length = np.zeros(len(envs)), np.zeros(len(envs), dtype=int)
-    returns, lengths = [], []
+    returns, lengths, frames, videos = [], [], [], 0
     while active:
-        with torch.inference_mode():
-            mean = agent.mean_action(torch.as_tensor(perturb_state(obs, rng, noise), dtype=torch.float32))
-        obs, rewards, term, trunc, _ = step_envs([envs[i] for i in active], to_env_action(mean.numpy().clip(-1.0, 1.0), low, high))
+        if video_dir and videos < video_episodes and active[0] == 0:  # the frame of the state acted on
+            frames.append(envs[0].render())
+        actions = agent.act(perturb_state(obs, rng, noise))
+        obs, rewards, term, trunc, _ = step_envs([envs[e] for e in active], actions)
         ep_return += rewards
         ep_length += 1
         keep = np.ones(len(active), dtype=bool)
         for j in np.flatnonzero(term | trunc):
             returns.append(float(ep_return[j]))
             lengths.append(int(ep_length[j]))
+            if frames and active[j] == 0:  # eval.csv's episode number names the video
+                path = os.path.join(video_dir, f"episode-{len(returns) - 1}.mp4")
+                import imageio.v2 as imageio
+                imageio.mimwrite(path, frames, fps=envs[0].metadata["render_fps"], macro_block_size=1)
+                print(f"  {path}: return {returns[-1]:.2f}, {lengths[-1]} steps")
+                frames, videos = [], videos + 1
             ep_return[j], ep_length[j] = 0.0, 0
-            if started < episodes:
-                started += 1
-            else:
-                keep[j] = False
+            keep[j] = started < episodes
+            started += keep[j]
         active = [e for e, k in zip(active, keep) if k]
         obs, ep_return, ep_length = obs[keep], ep_return[keep], ep_length[keep]
     for env in envs:
@@ -487,19 +536,26 @@ def evaluate(agent, env_id, episodes, noise, seed, num_envs, low, high):
     return returns, lengths
 
 
-def run_evaluation(agent, args, env_id, spaces, run_dir):
+def run_evaluation(agent, args, env_id, run_dir):
     """Table 3: the noisy test's statistics into eval.json, every episode into eval.csv."""
-    start = time.time()
-    returns, lengths = evaluate(agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed,
-                                args.eval_envs, spaces[2], spaces[3])
+    start, video_dir = time.time(), os.path.join(run_dir, "videos") if args.capture_video else None
+    try:
+        if video_dir:
+            os.makedirs(video_dir, exist_ok=True)
+        returns, lengths = evaluate(agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed,
+                                    args.eval_envs, video_dir, args.video_episodes)
+    except Exception as e:  # no GL backend, or no video writer: MuJoCo and imageio raise several types
+        if not video_dir:
+            raise
+        raise UsageError(f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
+                         f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})")
     r = np.array(returns)
     stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise, "mean": float(r.mean()),
-             "std": float(r.std()), "median": float(np.median(r)), "max": float(r.max()), "min": float(r.min()),
-             "eval_seed": args.eval_seed, "wall_s": round(time.time() - start, 2)}
+             "std": float(r.std()), "median": float(np.median(r)), "max": float(r.max()),
+             "min": float(r.min()), "eval_seed": args.eval_seed, "wall_s": round(time.time() - start, 2), **code_version()}
     with open(os.path.join(run_dir, "eval.csv"), "w", newline="") as f:
-        rows = csv.writer(f)
-        rows.writerow(["episode", "return", "length"])
-        rows.writerows((k, repr(ret), n) for k, (ret, n) in enumerate(zip(returns, lengths)))
+        csv.writer(f).writerows([["episode", "return", "length"], *((k, repr(x), n) for k, (x, n)
+                                                                    in enumerate(zip(returns, lengths)))])
     save_json(stats, os.path.join(run_dir, "eval.json"))
     print(f"noisy test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {stats['wall_s']} s")
     for key in ("mean", "std", "median", "max", "min"):
@@ -513,29 +569,207 @@ def evaluate_checkpoint(args):
         raise UsageError(f"checkpoint {args.checkpoint!r} does not exist")
     agent, ckpt = load_agent(args.checkpoint)
     env_id = args.env_id or ckpt["args"]["env_id"]
-    spaces = spaces_of(env_id)
-    if spaces[:2] != (ckpt["obs_dim"], ckpt["act_dim"]):
-        raise UsageError(f"the checkpoint was saved for observation/action sizes {ckpt['obs_dim']}/{ckpt['act_dim']}, "
-                         f"but {env_id} has {spaces[0]}/{spaces[1]}: pass the env it was trained on")
-    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else os.path.dirname(args.checkpoint)
+    obs_dim, act_dim, agent.low, agent.high = spaces_of(env_id)
+    if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
+        raise UsageError(f"the checkpoint was saved for observation/action sizes {agent.obs_dim}/"
+                         f"{agent.act_dim}, but {env_id} has {obs_dim}/{act_dim}: pass the env it was trained on")
+    beside = os.path.dirname(args.checkpoint)
+    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else beside
     os.makedirs(run_dir or ".", exist_ok=True)
     torch.set_num_threads(args.torch_threads)
-    return run_evaluation(agent, args, env_id, spaces, run_dir or ".")
+    return run_evaluation(agent, args, env_id, run_dir or ".")
 
 
-# ----------------------------------------------------------------------------- training
-def train(args):
-    spaces = spaces_of(args.env_id)
-    obs_dim, act_dim, low, high = spaces
-    threshold = fixed_threshold(args) if args.ms else None
-    dynamic = args.ms and threshold is None
-    std_init, decay_rate, decay_freq, std_min = std_params(args)
-    T, N = args.num_steps, args.num_envs
-    batch_size = T * N
+# ----------------------------------------------------------------------------- training: Alg. 1's two phases
+@dataclass
+class RunState:
+    """What carries over from one rollout to the next: each env's state and episode in progress."""
+    next_obs: np.ndarray
+    ep_return: np.ndarray
+    ep_length: np.ndarray
+    threshold: Optional[float]  # threshold_MS (None: dynamic mode before the first episode ends)
+    global_step: int = 0
+    best_return: float = -math.inf
+    episodes: int = 0
+    recent_returns: deque = field(default_factory=lambda: deque(maxlen=10))
+
+
+@dataclass
+class Rollout:
+    """One rollout, Alg. 1's replay buffer, as [T, N] arrays."""
+    obs: np.ndarray  # the raw states acted on
+    actions: np.ndarray  # the sampled actions, before clipping
+    rewards: np.ndarray  # scaled rewards
+    terminations: np.ndarray
+    dones: np.ndarray  # terminated or truncated
+    use_agent: np.ndarray  # Eq. 4.2's draw: True where the agent acted, False where MS did
+    truncated_final: dict  # {(t, i): final obs} of the episodes a time limit cut
+    episode_returns: list  # returns of the episodes that ended in it
+    last_obs: Optional[np.ndarray] = None  # the state after the last step
+
+
+def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
+    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store; fill Dataset_MS.
+    `ms` is None while MS is inactive: then the agent draws every action."""
+    T, N = args.num_steps, len(envs)
+    dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
+    # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
+    noise = torch.randn((T, N, agent.act_dim)).numpy()
+    use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms else np.ones((T, N), bool)
+    r = Rollout(np.zeros((T, N, agent.obs_dim), np.float32), np.zeros((T, N, agent.act_dim), np.float32),
+                np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool), use_agent, {}, [])
+    agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
+    ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
+    for step in range(T):
+        r.obs[step] = run.next_obs
+        state = r.obs[step]  # float32, as the update sees it
+        mean = agent_policy(state)
+        if ms and not use_agent[step].all():  # MS's mean only where MS draws
+            mean = np.where(use_agent[step][:, None], mean, ms_policy(state))
+        # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
+        action = mean + std * noise[step]
+        r.actions[step] = action
+        policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
+        if ms_dataset is not None:  # the (state, action) pairs of each env's episode in progress (detail 5)
+            ms_dataset.record(run.next_obs, policy_action)
+        env_action = to_env_action(policy_action, agent.low, agent.high)
+        run.next_obs, reward, term, trunc, final_obs = step_envs(envs, env_action)
+        done = term | trunc
+        r.rewards[step] = reward_scaler(reward, done) if reward_scaler else reward
+        r.terminations[step] = term
+        r.dones[step] = done
+        run.ep_return += reward
+        run.ep_length += 1
+        for i in np.flatnonzero(done) if final_obs else ():
+            if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
+                r.truncated_final[(step, i)] = final_obs[i]
+            ended = run.ep_return[i]
+            run.episodes += 1
+            run.best_return = max(run.best_return, ended)
+            run.recent_returns.append(ended)
+            r.episode_returns.append(ended)
+            if writer:
+                writer.add_scalar("charts/episodic_return", ended, run.global_step + i)
+                writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
+            if ms_dataset is not None:
+                if dynamic:  # Sec. 10: Eq. 5.1 on this run's best return so far; drop what is below (detail 8)
+                    run.threshold = threshold_ms(run.best_return, args.ms_threshold_factor)
+                    ms_dataset.drop_below(run.threshold)
+                # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
+                ms_dataset.end_episode(i, ended, run.threshold)
+            run.ep_return[i], run.ep_length[i] = 0.0, 0
+        run.global_step += N
+    r.last_obs = run.next_obs
+    return r
+
+
+@torch.no_grad()
+def prepare_batch(agent, ms, rollout, std, args, device):
+    """The rollout as flat tensors, with values, GAE and the behaviour policy, in one batched pass:
+    agent, MS and normaliser were fixed through the rollout. `ms` is None while MS is inactive."""
+    T, N = rollout.rewards.shape
+    to_device = lambda x: torch.as_tensor(x, dtype=torch.float32).to(device)
+    value_of = lambda raw: agent.critic(agent.obs_norm(to_device(raw))).view(-1).cpu().numpy().astype(np.float64)
+    b = {"obs": to_device(rollout.obs.reshape(T * N, -1)), "actions": to_device(rollout.actions.reshape(T * N, -1))}
+    b["ms_drawn"] = torch.from_numpy(~rollout.use_agent.reshape(T * N)).to(device)
+    b["nobs"] = agent.obs_norm(b["obs"])  # the normaliser stays frozen through the update
+    agent_mean = agent.actor_mean(b["nobs"])
+    values = value_of(b["obs"]).reshape(T, N)
+    # V of the state each step reached: the next step's, V(final obs) on truncation, 0 on termination
+    next_values = np.concatenate([values[1:], value_of(rollout.last_obs)[None]])
+    truncated = rollout.truncated_final
+    if truncated:
+        for (t, i), v in zip(truncated, value_of(np.stack(list(truncated.values())))):
+            next_values[t, i] = v
+    next_values[rollout.terminations] = 0.0
+    # GAE (Schulman et al.), as in PPO
+    advantages, returns = compute_gae(rollout.rewards, values, next_values, rollout.dones, args.gamma,
+                                      args.gae_lambda)
+    b.update(advantages=to_device(advantages.reshape(-1)), returns=to_device(returns.reshape(-1)),
+             values=to_device(values.reshape(-1)))
+    # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
+    if ms is None:
+        b["behavior_lp"], b["behavior_mean"] = gaussian_logprob(b["actions"], agent_mean, std), agent_mean
+    else:
+        ms_mean = ms(b["nobs"])
+        b["behavior_lp"] = behavior_logprob(b["actions"], agent_mean, ms_mean, std, args.ms_p, ~b["ms_drawn"],
+                                            args.behavior_logprob)
+        b["behavior_mean"] = torch.where(b["ms_drawn"][:, None], ms_mean, agent_mean)
+    return b
+
+
+def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
+    """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics."""
+    batch_size, act_dim = b["actions"].shape
     minibatch_size = batch_size // args.num_minibatches
+    # Eq. 3.4's entropy S: a constant with a fixed std (no gradient), kept in the loss and logged (detail 1)
+    entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
+    clipped = torch.zeros(2, device=b["actions"].device)  # clipped samples drawn by [agent, MS], all epochs
+    train_ms, ms_loss = ms is not None and len(ms_dataset) > 0, None
+    if train_ms:
+        ms_states, ms_actions = (x.to(b["actions"].device) for x in ms_dataset.tensors())
+        ms_nstates = agent.obs_norm(ms_states)
+    for epoch in range(args.update_epochs):
+        perm = torch.randperm(batch_size)
+        epoch_log_ratio = torch.empty(batch_size, device=b["actions"].device)
+        for start in range(0, batch_size, minibatch_size):
+            idx = perm[start:start + minibatch_size]
+            new_mean = agent.actor_mean(b["nobs"][idx])
+            new_value = agent.critic(b["nobs"][idx]).view(-1)
+            new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std)
+            mb_advantages = b["advantages"][idx]
+            if args.norm_adv:
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+            # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
+            pg_loss, log_ratio = clipped_policy_loss(new_logprob, b["behavior_lp"][idx], mb_advantages,
+                                                     args.clip_coef)
+            v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,
+                                args.clip_vloss)
+            # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
+            loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
+            if args.penalty_coef:
+                loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()
+            if train_ms:  # Eq. 4.1, Alg. 1's update(MS, Dataset_MS): MSE to the stored actions (detail 5)
+                ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
+                ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
+                loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
+            optimizer.zero_grad()
+            loss.backward()
+            clip_grad_norms_([agent, ms] if train_ms else [agent], args.max_grad_norm)
+            optimizer.step()
+            epoch_log_ratio[idx] = log_ratio.detach()
+        kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)  # Table 4's counts
+        clipped += epoch_clipped
+        if args.target_kl is not None and kl > args.target_kl:
+            break
+    with torch.no_grad():  # Eq. 4.5: penalty, the behaviour actions against the updated actor's means
+        l_e, mean_gap = penalty(agent.actor_mean(b["nobs"]), b["actions"], b["behavior_mean"])
+    n_ms, (n_clipped_agent, n_clipped_ms) = int(b["ms_drawn"].sum()), clipped.tolist()
+    return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
+            "approx_kl": kl.item(), "ms_loss": "" if ms_loss is None else ms_loss.item(),
+            "ms_trained": train_ms, "penalty": l_e.item(),
+            "penalty_mean_gap": mean_gap.item(), "ms_drawn": n_ms, "ms_sample_fraction": n_ms / batch_size,
+            "clipped_agent": n_clipped_agent, "clipped_ms": n_clipped_ms,
+            "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
+            "agent_clip_fraction": n_clipped_agent / max(1, (epoch + 1) * (batch_size - n_ms))}
+
+
+# progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
+TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learning_rate",
+        "policy_loss": "losses/policy_loss", "value_loss": "losses/value_loss", "entropy": "losses/entropy",
+        "approx_kl": "losses/approx_kl", "agent_clip_fraction": "losses/agent_clip_fraction",
+        "penalty": "losses/penalty", "penalty_mean_gap": "losses/penalty_mean_gap", "ms_active": "ms/active",
+        "ms_threshold": "ms/threshold", "ms_dataset_pairs": "ms/dataset_pairs", "ms_loss": "ms/loss",
+        "ms_sample_fraction": "ms/sample_fraction", "ms_clip_share": "ms/clip_share"}
+
+
+def train(args):
+    obs_dim, act_dim, low, high = spaces_of(args.env_id)
+    batch_size = args.num_steps * args.num_envs
     num_iterations = args.total_timesteps // batch_size
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
+    threshold = fixed_threshold(args) if args.ms else None
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
@@ -546,9 +780,9 @@ def train(args):
                    config=vars(args), name=run_name, save_code=True)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    # Seeding: the agent draws from the global generators, everything MS adds from ms_rng
+    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    # Seeding: the agent draws from the global generators, everything MS adds from ms_rng (detail 6)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -557,247 +791,107 @@ def train(args):
     ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")  # for the update
 
-    envs, next_obs = make_envs(args.env_id, N, args.seed)
-    agent = Agent(obs_dim, act_dim, args.norm_obs).to(device)
+    envs, first_obs = make_envs(args.env_id, args.num_envs, args.seed)
+    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high).to(device)
     ms = make_ms(obs_dim, act_dim, ms_rng).to(device) if args.ms else None
     # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
     params = list(agent.parameters()) + (list(ms.parameters()) if ms else [])
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
-    ms_dataset = MSDataset(args.ms_dataset_size, N)
-    reward_scaler = RewardScaler(N, args.gamma) if args.norm_reward else None
-
-    # Rollout storage (the replay buffer of Alg. 1): raw states, unclipped actions
-    obs_buf = np.zeros((T, N, obs_dim), dtype=np.float32)
-    actions_buf = np.zeros((T, N, act_dim), dtype=np.float32)
-    rewards_buf, terms_buf, dones_buf = np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool)
-    ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=int)  # each env's episode in progress
-    recent_returns, best_return, episodes = deque(maxlen=10), -math.inf, 0
-    ms_trained, ms_active_from = False, None
-    run_totals = dict.fromkeys(["ms_drawn", "actions_after_activation", "clipped", "ms_clipped"], 0)
-    global_step, best_avg_return, interrupted = 0, -math.inf, False
-    seconds = {"rollout": 0.0, "update": 0.0}  # training time, split
-    start_time = time.time()
-
-    columns = ["global_step", "std", "episodic_return", "ms_active", "ms_dataset_pairs", "ms_sample_fraction",
-               "ms_loss", "ms_clip_share", "agent_clip_fraction", "penalty", "policy_loss", "value_loss",
-               "entropy", "approx_kl", "sps"]
+    ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
+    reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
+    run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
+    ms_trained, ms_active_from, best_avg_return, interrupted = False, None, -math.inf, False
+    totals = dict.fromkeys(["ms_drawn", "actions_after_activation", "clipped", "ms_clipped"], 0)  # Table 4
+    seconds, start_time = {"rollout": 0.0, "update": 0.0}, time.time()
     progress_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
-    progress_csv = csv.DictWriter(progress_file, fieldnames=columns)
+    progress_csv = csv.DictWriter(progress_file, fieldnames=["global_step", "episodic_return", *TAGS])
     progress_csv.writeheader()
     from tqdm import tqdm
     bar = tqdm(total=num_iterations * batch_size, disable=not args.progress, unit="step", dynamic_ncols=True)
-    stop = StopFlag()
+    sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a run as Ctrl-C does
+    try:
+        for iteration in range(1, num_iterations + 1):
+            tick = time.time()
+            lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
+            std = std_schedule(run.global_step, *std_params(args))
+            # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
+            ms_active = ms_trained
+            ms_active_from = run.global_step if ms_active and ms_active_from is None else ms_active_from
+            # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
+            rollout = collect_rollout(envs, agent, ms if ms_active else None, ms_dataset, reward_scaler, run,
+                                      std, args, ms_rng, writer)
+            seconds["rollout"] += time.time() - tick
+            tick = time.time()
+            # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
+            batch = prepare_batch(agent, ms if ms_active else None, rollout, std, args, device)
+            stats = update(agent, ms, optimizer, batch, ms_dataset, std, args, ms_rng)
+            ms_trained = ms_trained or stats["ms_trained"]
+            agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
+            seconds["update"] += time.time() - tick
 
-    for iteration in range(1, num_iterations + 1):
-        iteration_start = time.time()
-        lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations) if args.anneal_lr else args.learning_rate
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        # Fig. 2: one fixed std for agent and MS through the rollout
-        std = std_schedule(global_step, std_init, decay_rate, decay_freq, std_min)
-        # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5)
-        ms_active = ms_trained
-        if ms_active and ms_active_from is None:
-            ms_active_from = global_step
-        # Eq. 4.2: eps from the main generator whichever policy draws; the choice from MS's own
-        noise = torch.randn((T, N, act_dim)).numpy()
-        use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms_active else np.ones((T, N), bool)
-        iteration_returns, truncated_final = [], []
-
-        agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
-        ms_policy = numpy_policy(ms, agent.obs_norm) if ms_active else None
-        for step in range(T):
-            obs_buf[step] = next_obs
-            mean = agent_policy(obs_buf[step])
-            if ms_active and not use_agent[step].all():  # MS's mean only where MS draws
-                mean = np.where(use_agent[step][:, None], mean, ms_policy(obs_buf[step]))
-            # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps
-            action = mean + std * noise[step]
-            actions_buf[step] = action
-            policy_action, raw_obs = np.minimum(np.maximum(action, -1.0), 1.0), next_obs  # np.clip, faster
-            next_obs, reward, term, trunc, final_obs = step_envs(envs, to_env_action(policy_action, low, high))
-            done = term | trunc
-            rewards_buf[step] = reward_scaler(reward, done) if reward_scaler else reward
-            terms_buf[step], dones_buf[step] = term, done
-            if final_obs:  # truncated (time limit): keep the final state to bootstrap its value; not on termination
-                truncated_final.extend((step, i, o) for i, o in final_obs.items() if trunc[i] and not term[i])
-            ep_return += reward
-            ep_length += 1
-            if ms is not None:
-                ms_dataset.record(raw_obs, policy_action)
-            for i in np.flatnonzero(done) if final_obs else ():  # final_obs: the envs whose episode ended
-                episodes += 1
-                best_return = max(best_return, ep_return[i])
-                recent_returns.append(ep_return[i])
-                iteration_returns.append(ep_return[i])
-                writer.add_scalar("charts/episodic_return", ep_return[i], global_step + i)
-                writer.add_scalar("charts/episodic_length", ep_length[i], global_step + i)
-                if ms is not None:
-                    # Alg. 1: store the episode in Dataset_MS if its return reaches threshold_MS
-                    if dynamic:  # Sec. 10: Eq. 5.1 on this run's best return so far
-                        new_threshold = threshold_ms(best_return, args.ms_threshold_factor)
-                        if threshold is not None and new_threshold > threshold:
-                            ms_dataset.drop_below(new_threshold)
-                        threshold = new_threshold
-                    ms_dataset.end_episode(i, ep_return[i], threshold)
-                ep_return[i], ep_length[i] = 0.0, 0
-            global_step += N
-            if stop.requested:
-                break
-        if stop.requested:
-            interrupted = True
-            break
-        seconds["rollout"] += time.time() - iteration_start
-        update_start = time.time()
-
-        # Values and the behaviour log-prob, batched: agent, MS and normaliser were fixed in the rollout
-        to_device = lambda x: torch.as_tensor(x, dtype=torch.float32).to(device)
-        value_of = lambda raw: agent.critic(agent.obs_norm(to_device(raw))).view(-1).cpu().numpy().astype(np.float64)
-        b_obs = to_device(obs_buf.reshape(batch_size, obs_dim))
-        b_actions = to_device(actions_buf.reshape(batch_size, act_dim))
-        b_ms_drawn = torch.from_numpy(~use_agent.reshape(batch_size)).to(device)
-        with torch.no_grad():
-            b_nobs = agent.obs_norm(b_obs)  # the normaliser stays frozen through the update
-            b_agent_mean = agent.actor_mean(b_nobs)
-            values = value_of(b_obs).reshape(T, N)
-            # value of the state each step reached: the next step's, V(final state) on truncation, 0 on termination
-            next_values = np.empty_like(values)
-            next_values[:-1], next_values[-1] = values[1:], value_of(next_obs)
-            if truncated_final:
-                for (t, i, _), v in zip(truncated_final, value_of(np.stack([o for _, _, o in truncated_final]))):
-                    next_values[t, i] = v
-            next_values[terms_buf] = 0.0
-            # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
-            if ms_active:
-                b_behavior_lp = behavior_logprob(b_actions, b_agent_mean, ms(b_nobs), std, args.ms_p,
-                                                 ~b_ms_drawn, args.behavior_logprob)
-            else:
-                b_behavior_lp = gaussian_logprob(b_actions, b_agent_mean, std)
-        # GAE (Schulman et al.), as in PPO
-        advantages, returns = compute_gae(rewards_buf, values, next_values, dones_buf, args.gamma, args.gae_lambda)
-        b_advantages, b_returns, b_values = (to_device(x.reshape(-1)) for x in (advantages, returns, values))
-
-        # Eq. 3.4's entropy S: a constant with a fixed std (no gradient); kept in the loss and logged
-        entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
-        clipped = torch.zeros(2, device=device)  # clipped samples drawn by [agent, MS], over all epochs and minibatches
-        ms_loss, train_ms = None, ms is not None and len(ms_dataset) > 0
-        epochs_run = 0
-        if train_ms:
-            ms_states, ms_actions = (x.to(device) for x in ms_dataset.tensors())
-            ms_nstates = agent.obs_norm(ms_states)
-        for epoch in range(args.update_epochs):
-            perm = torch.randperm(batch_size)
-            epoch_ratio = torch.empty(batch_size, device=device)
-            for start in range(0, batch_size, minibatch_size):
-                idx = perm[start:start + minibatch_size]
-                mb_nobs, mb_values = b_nobs[idx], b_values[idx]
-                new_mean = agent.actor_mean(mb_nobs)
-                new_value = agent.critic(mb_nobs).view(-1)
-                new_logprob = gaussian_logprob(b_actions[idx], new_mean, std)
-                mb_advantages = b_advantages[idx]
-                if args.norm_adv:
-                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-                # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
-                pg_loss, ratio = clipped_policy_loss(new_logprob, b_behavior_lp[idx], mb_advantages, args.clip_coef)
-                # Eq. 3.5: value loss (clipped around the old value, as CleanRL does)
-                mb_returns = b_returns[idx]
-                v_loss = (new_value - mb_returns) ** 2
-                if args.clip_vloss:
-                    v_clipped = mb_values + (new_value - mb_values).clamp(-args.clip_coef, args.clip_coef)
-                    v_loss = torch.max(v_loss, (v_clipped - mb_returns) ** 2)
-                v_loss = 0.5 * v_loss.mean()
-                # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
-                loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
-                if args.penalty_coef:
-                    loss = loss + args.penalty_coef * ((new_mean - b_actions[idx]) ** 2).mean()
-                if train_ms:  # Eq. 4.1 / Alg. 1 update(MS, Dataset_MS): MSE to the stored actions
-                    ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
-                    ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
-                    loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
-                optimizer.zero_grad()
-                loss.backward()
-                clip_grad_norms_([agent, ms] if train_ms else [agent], args.max_grad_norm)
-                optimizer.step()
-                epoch_ratio[idx] = ratio.detach()
-            # Table 4: clipped samples (|ratio - 1| > eps) by source; CleanRL's approximate KL
-            approx_kl = ((epoch_ratio - 1) - epoch_ratio.log()).mean()
-            is_clipped = (epoch_ratio - 1).abs() > args.clip_coef
-            clipped += torch.stack([(is_clipped & ~b_ms_drawn).sum(), (is_clipped & b_ms_drawn).sum()])
-            epochs_run += 1
-            if args.target_kl is not None and approx_kl > args.target_kl:
-                break
-
-        ms_trained = ms_trained or train_ms
-        with torch.no_grad():
-            # Eq. 4.5: penalty, MSE between the behaviour actions and the updated actor's mean actions
-            penalty = ((agent.actor_mean(b_nobs) - b_actions) ** 2).mean().item()
-        agent.obs_norm.update(b_obs)  # once per iteration, after the update (DESIGN.md, section 1)
-        seconds["update"] += time.time() - update_start
-        train_time = sum(seconds.values())
-
-        # Logging (Table 4 shares; Fig. 6 penalty)
-        n_ms = int(b_ms_drawn.sum())
-        n_clipped_agent, n_clipped_ms = clipped.tolist()
-        if ms_active:
-            run_totals["ms_drawn"] += n_ms
-            run_totals["actions_after_activation"] += batch_size
-            run_totals["clipped"] += n_clipped_agent + n_clipped_ms
-            run_totals["ms_clipped"] += n_clipped_ms
-        sps = int(global_step / train_time)
-        row = {"global_step": global_step, "std": std,
-               "episodic_return": np.mean(iteration_returns) if iteration_returns else "",
-               "ms_active": int(ms_active), "ms_dataset_pairs": len(ms_dataset), "ms_sample_fraction": n_ms / batch_size,
-               "ms_loss": "" if ms_loss is None else ms_loss.item(),
-               "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
-               "agent_clip_fraction": n_clipped_agent / max(1, epochs_run * (batch_size - n_ms)),
-               "penalty": penalty, "policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
-               "approx_kl": approx_kl.item(), "sps": sps}
-        progress_csv.writerow(row)
-        progress_file.flush()
-        tags = {"learning_rate": lr, "ms_threshold": threshold, **row}
-        for key, value in tags.items():  # CleanRL's groups: charts/, losses/; MS's own: ms/
-            group = "ms" if key.startswith("ms_") else "charts" if key in ("std", "sps", "learning_rate") else "losses"
-            if key not in ("global_step", "episodic_return") and value not in ("", None):
-                writer.add_scalar(f"{group}/{key.removeprefix('ms_')}", value, global_step)
-        if args.save_best and recent_returns and np.mean(recent_returns) > best_avg_return:
-            best_avg_return = float(np.mean(recent_returns))
-            save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args, spaces)
-        bar.update(batch_size)
-        bar.set_postfix_str(f"SPS {sps} | return {np.mean(recent_returns) if recent_returns else float('nan'):.1f} "
-                            f"| std {std:g} | MS {'on' if ms_active else ('off' if ms else 'none')} {len(ms_dataset)} pairs")
-
-    stop.restore()
+            if ms_active:  # Table 4's shares, after activation
+                totals["ms_drawn"] += stats["ms_drawn"]
+                totals["actions_after_activation"] += batch_size
+                totals["clipped"] += stats["clipped_agent"] + stats["clipped_ms"]
+                totals["ms_clipped"] += stats["clipped_ms"]
+            sps = int(run.global_step / sum(seconds.values()))
+            row = {"global_step": run.global_step, "std": std, "sps": sps, "learning_rate": lr,
+                   "episodic_return": np.mean(rollout.episode_returns) if rollout.episode_returns else "",
+                   "ms_active": int(ms_active), "ms_threshold": run.threshold,
+                   "ms_dataset_pairs": len(ms_dataset or ()),
+                   **{k: stats[k] for k in TAGS if k in stats}}
+            progress_csv.writerow(row)
+            progress_file.flush()
+            for key, tag in TAGS.items():
+                if row[key] not in ("", None):
+                    writer.add_scalar(tag, row[key], run.global_step)
+            avg_return = np.mean(run.recent_returns) if run.recent_returns else -math.inf
+            if args.save_best and avg_return > best_avg_return:
+                best_avg_return = avg_return
+                save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args)
+            bar.update(batch_size)
+            ms_state = "on" if ms_active else "off" if ms else "none"
+            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state} "
+                                f"{len(ms_dataset or ())} pairs")
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here, and still write the agent and the summary
+        interrupted = True
+    signal.signal(signal.SIGTERM, sigterm)
     bar.close()
     for env in envs:
         env.close()
-    summary = {
-        "env_id": args.env_id, "exp_name": args.exp_name, "seed": args.seed, "total_timesteps": args.total_timesteps,
-        "global_step": global_step,
-        "ms_enabled": args.ms, "ms_p": args.ms_p, "behavior_logprob": args.behavior_logprob,
-        "ms_threshold_mode": args.ms_threshold_mode, "ms_threshold": None if threshold is None else float(threshold),
-        "ms_active_from_step": ms_active_from, "ms_dataset_pairs": len(ms_dataset),
-        "ms_sample_fraction": run_totals["ms_drawn"] / max(1, run_totals["actions_after_activation"]),
-        "ms_clip_share": run_totals["ms_clipped"] / max(1, run_totals["clipped"]),
-        "final_avg_return": float(np.mean(recent_returns)) if recent_returns else None,
-        "best_return": float(best_return) if episodes else None, "episodes": episodes,
-        "sps": int(global_step / max(1e-9, sum(seconds.values()))),
-        **{f"time_{k}_s": round(v, 3) for k, v in seconds.items()}, "wall_s": round(time.time() - start_time, 2),
-        "std_preset": args.std_preset, "run_name": run_name, "interrupted": interrupted}
-    save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args, spaces)
+    copied = ("env_id", "exp_name", "seed", "total_timesteps", "std_preset", "ms_p", "behavior_logprob",
+              "ms_threshold_mode")
+    summary = {**{k: getattr(args, k) for k in copied},
+               "global_step": run.global_step, "ms_enabled": args.ms, "run_name": run_name,
+               "ms_threshold": None if run.threshold is None else float(run.threshold),
+               "ms_active_from_step": ms_active_from, "ms_dataset_pairs": len(ms_dataset or ()),
+               "ms_sample_fraction": totals["ms_drawn"] / max(1, totals["actions_after_activation"]),
+               "ms_clip_share": totals["ms_clipped"] / max(1, totals["clipped"]),
+               "final_avg_return": float(np.mean(run.recent_returns)) if run.recent_returns else None,
+               "best_return": float(run.best_return) if run.episodes else None, "episodes": run.episodes,
+               "sps": int(run.global_step / max(1e-9, sum(seconds.values()))),
+               "time_rollout_s": round(seconds["rollout"], 3), "time_update_s": round(seconds["update"], 3),
+               "wall_s": round(time.time() - start_time, 2), "interrupted": interrupted, **code_version()}
+    save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args)
     save_json(summary, os.path.join(run_dir, "summary.json"))
     writer.close()
     progress_file.close()
-    print(f"{run_name}: {global_step} steps, final avg return {summary['final_avg_return']}, "
+    print(f"{run_name}: {run.global_step} steps, final avg return {summary['final_avg_return']}, "
           f"best {summary['best_return']}, {summary['sps']} SPS, MS active from {ms_active_from}")
     if interrupted:
         print(f"interrupted: saved agent.pt and summary.json in {run_dir}", file=sys.stderr)
     elif args.eval_episodes:
-        summary["eval"] = run_evaluation(agent.cpu(), args, args.env_id, spaces, run_dir)
+        summary["eval"] = run_evaluation(agent.cpu(), args, args.env_id, run_dir)
     return summary
 
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen MuJoCo rendering on machines with no screen
     try:
         check_args(args)
         if args.eval_only:
