@@ -1,12 +1,11 @@
 """PPO with Model-Support (PPO_MS), in one file.
 
 Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support".
-PPO (CleanRL's continuous-action machinery) plus Model-Support (MS): a supervised copy of the actor,
-trained by MSE on the state-action pairs of high-return episodes (Dataset_MS, Eq. 4.1), that draws a
-share 1 - p of the rollout's actions (the mixture behaviour policy, Eq. 4.2). The clipped objective
-uses the ratio against that behaviour policy (Eq. 4.3-4.4). Both policies sample with one fixed,
-decaying std (Table 1, Fig. 2). After training MS is dropped and the agent is tested with its mean
-action on noisy states (Sec. 7). "detail N" in a comment: the README's Implementation details, N.
+PPO (CleanRL's continuous-action PPO) plus Model-Support (MS): a copy of the actor trained by MSE on
+the state-action pairs of high-return episodes (Dataset_MS, Eq. 4.1) that draws a share 1 - p of
+the actions (the mixture behaviour policy, Eq. 4.2); the clipped objective takes the ratio against
+that mixture (Eq. 4.3-4.4). Both sample with one fixed, decaying std (Table 1). After training MS is
+dropped and the agent is tested on noisy states (Sec. 7). "detail N": README, Implementation details.
 
     python ppo_ms.py --env-id Ant-v4 --ms-threshold-factor 0.8    # PPO_MS
     python ppo_ms.py --env-id Ant-v4 --no-ms                      # plain PPO, same seed
@@ -39,23 +38,18 @@ REFERENCE_BEST_RETURNS = {"Hopper-v4": 3164.9, "HalfCheetah-v4": 2541.7, "Ant-v4
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}
 MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)
-
+TRACKING_CAMERA = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Swimmer", "Walker2d")  # MuJoCo's "track"
 
 @dataclass
 class Args:
     exp_name: str = "ppo_ms"  # the name of this experiment (part of the default run name)
     seed: int = 1  # seed of torch, numpy, the envs; MS uses its own generator seeded from it
-    torch_deterministic: bool = True  # torch.backends.cudnn.deterministic
     cuda: bool = False  # run the update on CUDA when available (64-unit nets are faster on the CPU)
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
-    track: bool = False  # log to Weights and Biases (needs the wandb package)
-    wandb_project_name: str = "ppo_ms"  # the wandb project
-    wandb_entity: Optional[str] = None  # the wandb entity (team)
     output_dir: str = "runs"  # folder holding the run folders
     run_name: Optional[str] = None  # run folder name (default {env_id}__{exp_name}__{seed}__{unix time})
     progress: bool = True  # show a progress bar
-
-    env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: its checkpoint's)
+    env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: the saved one)
     total_timesteps: int = 1_000_000  # total env steps of training (the paper uses 5M)
     learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
     num_envs: int = 1  # parallel envs
@@ -74,13 +68,11 @@ class Args:
     target_kl: Optional[float] = None  # stop the epochs early past this approximate KL
     norm_obs: bool = True  # normalise observations by running statistics kept inside the model
     norm_reward: bool = True  # scale rewards by the running std of the discounted return
-
     std_preset: Literal["standard", "greedy"] = "standard"  # std schedule of Table 1
     std_init: Optional[float] = None  # initial std (overrides the preset)
     std_decay_rate: Optional[float] = None  # std decrement per decay period (overrides the preset)
     std_decay_freq: Optional[int] = None  # env steps per decay period (overrides the preset)
     std_min: Optional[float] = None  # minimum std (overrides the preset)
-
     ms: bool = True  # use Model-Support (--no-ms is plain PPO)
     ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
     ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
@@ -90,17 +82,14 @@ class Args:
     ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
     behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawer's
     penalty_coef: float = 0.0  # weight of the penalty of Eq. 4.5 in the loss (0: logged only)
-
     eval_episodes: int = 10  # noisy-test episodes after training (the paper uses 500; 0: no test)
     eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7 noise; mixed: add or mul per step
     eval_seed: int = 12345  # seed of the test's envs and noise
-    eval_envs: int = 8  # parallel envs of the test
     eval_only: bool = False  # only test the agent of --checkpoint
     checkpoint: Optional[str] = None  # agent.pt to test with --eval-only
     save_best: bool = False  # also keep agent_best.pt, the agent at its best average training return
     capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
     video_episodes: int = 3  # how many of the test's episodes --capture-video records
-
 
 class UsageError(Exception):
     """Bad input: main() prints `error: <message>` and exits with code 2."""
@@ -111,29 +100,23 @@ def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
     """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps."""
     return max(std_min, round(std_init - decay_rate * (step // decay_freq), 6))
 
-
 def threshold_ms(best_return, factor):
     """Eq. 5.1: factor * best for best >= 0; never above best when best < 0."""
     return best_return - (1.0 - factor) * abs(best_return)
-
 
 def gaussian_logprob(action, mean, std):
     """log N(action; mean, std^2 I), summed over action dims."""
     z = (action - mean) / std
     return (-0.5 * z * z - math.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
     """Eq. 4.2-4.3: log-density of the behaviour policy that drew `action`.
     mixture: log(p N(a; mu_agent) + (1 - p) N(a; mu_ms)); selected: the drawing policy's."""
-    agent_lp = gaussian_logprob(action, agent_mean, std)
-    ms_lp = gaussian_logprob(action, ms_mean, std)
+    agent_lp, ms_lp = gaussian_logprob(action, agent_mean, std), gaussian_logprob(action, ms_mean, std)
     if mode == "selected":
         return torch.where(use_agent, agent_lp, ms_lp)
-    log_p = math.log(p) if p > 0 else -math.inf
-    log_1mp = math.log1p(-p) if p < 1 else -math.inf
+    log_p, log_1mp = math.log(p) if p > 0 else -math.inf, math.log1p(-p) if p < 1 else -math.inf
     return torch.logsumexp(torch.stack([agent_lp + log_p, ms_lp + log_1mp]), dim=0)
-
 
 def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     """Eq. 4.4 (Eq. 3.2 with the ratio of Eq. 4.3), as a loss to minimise. Returns (loss, log-ratio)."""
@@ -141,7 +124,6 @@ def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     ratio = log_ratio.exp()
     surrogate = torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages)
     return -surrogate.mean(), log_ratio
-
 
 def ratio_stats(log_ratio, ms_drawn, clip_coef):
     """CleanRL's approximate KL, (r - 1) - log r, from the log-ratio (finite where r underflows), and
@@ -151,7 +133,6 @@ def ratio_stats(log_ratio, ms_drawn, clip_coef):
     counts = torch.stack([(is_clipped & ~ms_drawn).sum(), (is_clipped & ms_drawn).sum()])
     return ((ratio - 1) - log_ratio).mean(), counts
 
-
 def value_loss(new_value, old_value, returns, clip_coef, clip):
     """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does."""
     loss = (new_value - returns) ** 2
@@ -160,24 +141,20 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
         loss = torch.max(loss, (clipped - returns) ** 2)
     return 0.5 * loss.mean()
 
-
 def penalty(actor_mean, actions, behavior_mean):
     """Eq. 4.5: L^E, the MSE between the behaviour actions and the actor's mean actions; and its
     std-free part, the mean squared gap between the actor's mean and the drawing policy's mean."""
     return ((actor_mean - actions) ** 2).mean(), ((actor_mean - behavior_mean) ** 2).mean()
 
-
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
     """GAE over [T, N] arrays. next_values[t] is the value of the state step t reached
     (V(final obs) on truncation, 0 on termination); dones[t] cuts the recursion."""
-    advantages = np.zeros_like(rewards)
-    last = np.zeros_like(rewards[0])
+    advantages, last = np.zeros_like(rewards), np.zeros_like(rewards[0])
     for t in reversed(range(len(rewards))):
         delta = rewards[t] + gamma * next_values[t] - values[t]
         last = delta + gamma * gae_lambda * (1.0 - dones[t]) * last
         advantages[t] = last
     return advantages, advantages + values
-
 
 def perturb_state(state, rng, noise):
     """Sec. 7: additive U[-0.1, 0.1] or multiplicative U[0.9, 1.1] noise, element-wise on the raw
@@ -186,15 +163,13 @@ def perturb_state(state, rng, noise):
         return state
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
-    n = len(state)
-    use_add = rng.random((n, 1)) < 0.5 if noise == "mixed" else np.full((n, 1), noise == "add")
+    shape = (len(state), 1)
+    use_add = rng.random(shape) < 0.5 if noise == "mixed" else np.full(shape, noise == "add")
     return np.where(use_add, added, multiplied)
-
 
 def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
     """Running mean/var update from a batch's moments (Chan et al.); numpy or torch."""
-    delta = batch_mean - mean
-    total = count + batch_count
+    delta, total = batch_mean - mean, count + batch_count
     m2 = var * count + batch_var * batch_count + delta**2 * count * batch_count / total
     return mean + delta * batch_count / total, m2 / total, total
 
@@ -212,29 +187,22 @@ class ObsNormalizer(nn.Module):
         self.register_buffer("count", torch.tensor(1e-4))
 
     def update(self, raw_obs):
-        moments = (raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs))
+        moments = raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs)
         self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *moments)
 
     def forward(self, raw_obs):
-        if not self.enabled:
-            return raw_obs
-        return ((raw_obs - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-10.0, 10.0)
-
-
-def layer_init(layer, std=math.sqrt(2), generator=None):
-    nn.init.orthogonal_(layer.weight, std, generator=generator)
-    nn.init.zeros_(layer.bias)
-    return layer
-
+        return ((raw_obs - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-10, 10) if self.enabled else raw_obs
 
 def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
-    """Sec. 4: three Linear layers (64-64 hidden), Tanh after each hidden layer, and after the
-    output for the actor and MS (mean action in [-1, 1])."""
-    layers = [layer_init(nn.Linear(obs_dim, 64), generator=generator), nn.Tanh(),
-              layer_init(nn.Linear(64, 64), generator=generator), nn.Tanh(),
-              layer_init(nn.Linear(64, out_dim), out_std, generator=generator)]
+    """Sec. 4: three Linear layers (64-64 hidden, orthogonal init), Tanh after each hidden layer, and
+    after the output for the actor and MS (mean action in [-1, 1])."""
+    def linear(n_in, n_out, std=math.sqrt(2)):
+        layer = nn.Linear(n_in, n_out)
+        nn.init.orthogonal_(layer.weight, std, generator=generator)
+        nn.init.zeros_(layer.bias)
+        return layer
+    layers = [linear(obs_dim, 64), nn.Tanh(), linear(64, 64), nn.Tanh(), linear(64, out_dim, out_std)]
     return nn.Sequential(*layers, *([nn.Tanh()] if tanh_out else []))
-
 
 class Agent(nn.Module):
     """Sec. 4's actor-critic with its observation normaliser and the env's action bounds
@@ -257,18 +225,9 @@ class Agent(nn.Module):
         mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).cpu().numpy()
         return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)
 
-
-def make_ms(obs_dim, act_dim, generator):
-    """MS: the actor's architecture (Sec. 4), initialised from MS's own generator. nn.Linear's
-    default init draws from the global generator, so its state is restored afterwards."""
-    with torch.random.fork_rng(devices=[]):
-        return make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=generator)
-
-
-# ----------------------------------------------------------------------------- speed code, tested against torch
 def numpy_policy(actor, obs_norm):
-    """A numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed: on one small
-    state numpy's calls cost a fraction of torch's. It mirrors Linear-Tanh stacks and refuses others."""
+    """Speed code: a numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed (on
+    one small state numpy's calls cost a fraction of torch's). It refuses all but Linear-Tanh stacks."""
     kinds = [type(m) for m in actor]
     if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
         raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
@@ -284,17 +243,6 @@ def numpy_policy(actor, obs_norm):
     return mean_action
 
 
-def clip_grad_norms_(nets, max_norm):
-    """nn.utils.clip_grad_norm_ on each net, in one pass: the same arithmetic in a fraction of the calls."""
-    grads = [[p.grad for p in net.parameters()] for net in nets]
-    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
-    start = 0
-    for net_grads in grads:
-        total_norm = torch.linalg.vector_norm(torch.stack(norms[start:start + len(net_grads)]), 2.0)
-        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
-        start += len(net_grads)
-
-
 # ----------------------------------------------------------------------------- Dataset_MS
 class MSDataset:
     """Dataset_MS (Alg. 1): whole episodes whose return reached threshold_MS, as (raw state, action
@@ -302,9 +250,8 @@ class MSDataset:
     episode in progress, across rollouts, until it ends."""
 
     def __init__(self, max_pairs, num_envs):
-        self.max_pairs = max_pairs
+        self.max_pairs, self.num_pairs = max_pairs, 0
         self.episodes = deque()  # (return, states, actions), oldest first
-        self.num_pairs = 0
         self.current = [([], []) for _ in range(num_envs)]
 
     def __len__(self):
@@ -322,7 +269,8 @@ class MSDataset:
         self.current[env_index] = ([], [])
         if episode_return < threshold or len(states) > self.max_pairs:
             return
-        self.episodes.append((episode_return, np.array(states, np.float32), np.array(actions, np.float32)))
+        states, actions = np.array(states, np.float32), np.array(actions, np.float32)
+        self.episodes.append((episode_return, states, actions))
         self.num_pairs += len(states)
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
@@ -341,7 +289,6 @@ def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
     return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
 
-
 def step_envs(envs, env_actions):
     """Step every env; one whose episode ends is reset in the same step (so no fake transition
     exists), its last observation returned in `final_obs` {env index: obs}."""
@@ -349,14 +296,12 @@ def step_envs(envs, env_actions):
     for i, (env, action) in enumerate(zip(envs, env_actions)):
         o, r, term, trunc, _ = env.step(action)
         if term or trunc:
-            final_obs[i] = o
-            o = env.reset()[0]
+            final_obs[i], o = o, env.reset()[0]
         obs.append(o)
         rewards.append(r)
         terminations.append(term)
         truncations.append(trunc)
     return np.stack(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
-
 
 class RewardScaler:
     """CleanRL's reward normalisation: divide by the running std of the discounted return (which
@@ -376,7 +321,6 @@ class RewardScaler:
         self.ret = ret
         return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
 
-
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
     return policy_action if low is None else low + (policy_action + 1.0) * 0.5 * (high - low)
@@ -387,13 +331,12 @@ def std_params(args):
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
     return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
 
-
 def spaces_of(env_id):
     """(obs_dim, act_dim, low, high) of a Box-action env, or a UsageError."""
     try:
         env = gym.make(env_id)
     except Exception as e:  # gymnasium raises several types for ids and missing extras
-        raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); pass an id such as Hopper-v4")
+        raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4")
     act, obs = env.action_space, env.observation_space
     env.close()
     if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
@@ -404,29 +347,24 @@ def spaces_of(env_id):
         low = high = None  # the policy's own range: no rescaling
     return obs.shape[0], act.shape[0], low, high
 
-
 # Every float flag must be finite; these must also lie in their interval
 INTERVALS = {"learning_rate": "(0, inf)", "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "clip_coef": "(0, inf)",
              "ent_coef": "[0, inf)", "vf_coef": "[0, inf)", "max_grad_norm": "(0, inf)",
              "target_kl": "(0, inf)", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)", "penalty_coef": "[0, inf)"}
-POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size",
-            "eval_envs", "torch_threads", "video_episodes"]
-
-
-def in_interval(value, interval):
-    low, high = (float(x) for x in interval[1:-1].split(","))
-    above = low <= value if interval[0] == "[" else low < value
-    return above and (value <= high if interval[-1] == "]" else value < high)
-
+POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+            "ms_dataset_size", "torch_threads", "video_episodes"]
 
 def check_args(args):
     flag = lambda name: "--" + name.replace("_", "-")
     for f in fields(args):
-        value = getattr(args, f.name)
+        value, interval = getattr(args, f.name), INTERVALS.get(f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise UsageError(f"{flag(f.name)} must be a finite number, got {value}")
-        if f.name in INTERVALS and value is not None and not in_interval(value, INTERVALS[f.name]):
-            raise UsageError(f"{flag(f.name)} must lie in {INTERVALS[f.name]}, got {value}")
+        if interval and value is not None:
+            low, high = (float(x) for x in interval[1:-1].split(","))
+            if not ((low <= value if interval[0] == "[" else low < value) and
+                    (value <= high if interval[-1] == "]" else value < high)):
+                raise UsageError(f"{flag(f.name)} must lie in {interval}, got {value}")
     for name in POSITIVE + ["eval_episodes"] * args.eval_only:
         if getattr(args, name) <= 0:
             raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
@@ -442,35 +380,31 @@ def check_args(args):
     if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
 
-
 def fixed_threshold(args):
     """Sec. 5.1: threshold_MS for the fixed mode, first match wins; None in dynamic mode."""
     if args.ms_threshold is not None or args.ms_threshold_mode == "dynamic":
         return args.ms_threshold
     best = REFERENCE_BEST_RETURNS.get(args.env_id) if args.ppo_best_return is None else args.ppo_best_return
     if best is None:
-        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R (a --no-ms run's "
-                         "best_return), --ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
+        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R (a --no-ms "
+                         "run's best_return), --ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
     return threshold_ms(best, args.ms_threshold_factor)
-
 
 def code_version():
     """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
     here = os.path.abspath(__file__)
     try:
-        git = subprocess.run(["git", "-C", os.path.dirname(here), "rev-parse", "HEAD"], capture_output=True, text=True)
-        commit = git.stdout.strip() or None
+        git = subprocess.run(["git", "-C", os.path.dirname(here), "rev-parse", "HEAD"], capture_output=True,
+                             text=True).stdout.strip()
     except OSError:  # no git on this machine
-        commit = None
+        git = ""
     with open(here, "rb") as f:
-        return {"code_sha256": hashlib.sha256(f.read()).hexdigest(), "git_commit": commit}
-
+        return {"code_sha256": hashlib.sha256(f.read()).hexdigest(), "git_commit": git or None}
 
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
     write(f"{path}.tmp")
     os.replace(f"{path}.tmp", path)
-
 
 def save_json(obj, path):
     def write(tmp):
@@ -478,13 +412,11 @@ def save_json(obj, path):
             json.dump(obj, f, indent=2)
     atomic_save(write, path)
 
-
 def save_agent(path, agent, ms, args):
     bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}
     ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": agent.obs_dim,
             "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {})}
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
-
 
 def load_agent(path):
     """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
@@ -494,45 +426,36 @@ def load_agent(path):
         agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)
         agent.load_state_dict(ckpt["agent"])
     except Exception as e:
-        raise UsageError(f"cannot load checkpoint {path!r} ({type(e).__name__}: {e}); pass a ppo_ms.py agent.pt")
+        raise UsageError(f"cannot load checkpoint {path!r} ({type(e).__name__}: {e}); pass an agent.pt")
     return agent.eval(), ckpt
 
 
 # ----------------------------------------------------------------------------- noisy testing (Sec. 7)
-def evaluate(agent, env_id, episodes, noise, seed, num_envs, video_dir=None, video_episodes=0):
+def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episodes=0):
     """Sec. 7: MS dropped, the agent acts with its mean action (normaliser frozen) while `noise`
-    perturbs every raw state. Runs exactly `episodes` episodes; returns (returns, lengths). With
-    `video_dir`, the first env's first `video_episodes` episodes are also saved there as mp4."""
+    perturbs every raw state; episode k starts from reset(seed + k). Returns (returns, lengths).
+    With `video_dir`, the first `video_episodes` episodes are also saved there as mp4."""
     rng = np.random.default_rng(seed)
-    render = {"render_mode": "rgb_array"} if video_dir else {}
-    envs, obs = make_envs(env_id, min(num_envs, episodes), seed, **render)
-    active, started = list(range(len(envs))), len(envs)  # the envs still running an episode
-    ep_return, ep_length = np.zeros(len(envs)), np.zeros(len(envs), dtype=int)
-    returns, lengths, frames, videos = [], [], [], 0
-    while active:
-        if video_dir and videos < video_episodes and active[0] == 0:  # the frame of the state acted on
-            frames.append(envs[0].render())
-        actions = agent.act(perturb_state(obs, rng, noise))
-        obs, rewards, term, trunc, _ = step_envs([envs[e] for e in active], actions)
-        ep_return += rewards
-        ep_length += 1
-        keep = np.ones(len(active), dtype=bool)
-        for j in np.flatnonzero(term | trunc):
-            returns.append(float(ep_return[j]))
-            lengths.append(int(ep_length[j]))
-            if frames and active[j] == 0:  # eval.csv's episode number names the video
-                path = os.path.join(video_dir, f"episode-{len(returns) - 1}.mp4")
-                import imageio.v2 as imageio
-                imageio.mimwrite(path, frames, fps=envs[0].metadata["render_fps"], macro_block_size=1)
-                print(f"  {path}: return {returns[-1]:.2f}, {lengths[-1]} steps")
-                frames, videos = [], videos + 1
-            ep_return[j], ep_length[j] = 0.0, 0
-            keep[j] = started < episodes
-            started += keep[j]
-        active = [e for e, k in zip(active, keep) if k]
-        obs, ep_return, ep_length = obs[keep], ep_return[keep], ep_length[keep]
-    for env in envs:
-        env.close()
+    camera = {"camera_name": "track"} if env_id.split("-")[0] in TRACKING_CAMERA else {}
+    env = gym.make(env_id, **({"render_mode": "rgb_array", **camera} if video_dir else {}))
+    returns, lengths = [], []
+    for k in range(episodes):
+        obs, frames, done = env.reset(seed=seed + k)[0], [], False
+        returns.append(0.0)
+        lengths.append(0)
+        while not done:
+            if k < video_episodes and video_dir:  # the frame of the state acted on
+                frames.append(env.render())
+            obs, reward, terminated, truncated, _ = env.step(agent.act(perturb_state(obs[None], rng, noise))[0])
+            returns[-1] += float(reward)
+            lengths[-1] += 1
+            done = terminated or truncated
+        if frames:  # named by the episode's row in eval.csv
+            import imageio.v2 as imageio
+            path = os.path.join(video_dir, f"episode-{k}.mp4")
+            imageio.mimwrite(path, frames, fps=env.metadata["render_fps"], macro_block_size=1)
+            print(f"  {path}: return {returns[-1]:.2f}, {len(frames)} steps")
+    env.close()
     return returns, lengths
 
 
@@ -543,7 +466,7 @@ def run_evaluation(agent, args, env_id, run_dir):
         if video_dir:
             os.makedirs(video_dir, exist_ok=True)
         returns, lengths = evaluate(agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed,
-                                    args.eval_envs, video_dir, args.video_episodes)
+                                    video_dir, args.video_episodes)
     except Exception as e:  # no GL backend, or no video writer: MuJoCo and imageio raise several types
         if not video_dir:
             raise
@@ -552,16 +475,17 @@ def run_evaluation(agent, args, env_id, run_dir):
     r = np.array(returns)
     stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise, "mean": float(r.mean()),
              "std": float(r.std()), "median": float(np.median(r)), "max": float(r.max()),
-             "min": float(r.min()), "eval_seed": args.eval_seed, "wall_s": round(time.time() - start, 2), **code_version()}
+             "min": float(r.min()), "eval_seed": args.eval_seed, "wall_s": round(time.time() - start, 2),
+             **code_version()}
     with open(os.path.join(run_dir, "eval.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([["episode", "return", "length"], *((k, repr(x), n) for k, (x, n)
-                                                                    in enumerate(zip(returns, lengths)))])
+        rows = csv.writer(f)
+        rows.writerow(["episode", "return", "length"])
+        rows.writerows((k, repr(x), n) for k, (x, n) in enumerate(zip(returns, lengths)))
     save_json(stats, os.path.join(run_dir, "eval.json"))
     print(f"noisy test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {stats['wall_s']} s")
     for key in ("mean", "std", "median", "max", "min"):
         print(f"  {key:<7}{stats[key]:>12.2f}")
     return stats
-
 
 def evaluate_checkpoint(args):
     """--eval-only: test a saved agent, on its own env unless --env-id is given."""
@@ -593,7 +517,6 @@ class RunState:
     episodes: int = 0
     recent_returns: deque = field(default_factory=lambda: deque(maxlen=10))
 
-
 @dataclass
 class Rollout:
     """One rollout, Alg. 1's replay buffer, as [T, N] arrays."""
@@ -603,10 +526,9 @@ class Rollout:
     terminations: np.ndarray
     dones: np.ndarray  # terminated or truncated
     use_agent: np.ndarray  # Eq. 4.2's draw: True where the agent acted, False where MS did
-    truncated_final: dict  # {(t, i): final obs} of the episodes a time limit cut
-    episode_returns: list  # returns of the episodes that ended in it
+    truncated_final: dict = field(default_factory=dict)  # {(t, i): final obs} where a time limit cut
+    episode_returns: list = field(default_factory=list)  # returns of the episodes that ended in it
     last_obs: Optional[np.ndarray] = None  # the state after the last step
-
 
 def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
     """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store; fill Dataset_MS.
@@ -617,27 +539,24 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     noise = torch.randn((T, N, agent.act_dim)).numpy()
     use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms else np.ones((T, N), bool)
     r = Rollout(np.zeros((T, N, agent.obs_dim), np.float32), np.zeros((T, N, agent.act_dim), np.float32),
-                np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool), use_agent, {}, [])
+                np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool), use_agent)
     agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
     ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
     for step in range(T):
         r.obs[step] = run.next_obs
-        state = r.obs[step]  # float32, as the update sees it
-        mean = agent_policy(state)
+        mean = agent_policy(r.obs[step])
         if ms and not use_agent[step].all():  # MS's mean only where MS draws
-            mean = np.where(use_agent[step][:, None], mean, ms_policy(state))
+            mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
-        action = mean + std * noise[step]
-        r.actions[step] = action
+        r.actions[step] = action = mean + std * noise[step]
         policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
-        if ms_dataset is not None:  # the (state, action) pairs of each env's episode in progress (detail 5)
+        if ms_dataset is not None:  # each env's episode in progress, clipped actions (detail 5)
             ms_dataset.record(run.next_obs, policy_action)
         env_action = to_env_action(policy_action, agent.low, agent.high)
         run.next_obs, reward, term, trunc, final_obs = step_envs(envs, env_action)
         done = term | trunc
         r.rewards[step] = reward_scaler(reward, done) if reward_scaler else reward
-        r.terminations[step] = term
-        r.dones[step] = done
+        r.terminations[step], r.dones[step] = term, done
         run.ep_return += reward
         run.ep_length += 1
         for i in np.flatnonzero(done) if final_obs else ():
@@ -652,7 +571,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
                 writer.add_scalar("charts/episodic_return", ended, run.global_step + i)
                 writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
             if ms_dataset is not None:
-                if dynamic:  # Sec. 10: Eq. 5.1 on this run's best return so far; drop what is below (detail 8)
+                if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
                     run.threshold = threshold_ms(run.best_return, args.ms_threshold_factor)
                     ms_dataset.drop_below(run.threshold)
                 # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
@@ -662,25 +581,23 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     r.last_obs = run.next_obs
     return r
 
-
 @torch.no_grad()
 def prepare_batch(agent, ms, rollout, std, args, device):
     """The rollout as flat tensors, with values, GAE and the behaviour policy, in one batched pass:
     agent, MS and normaliser were fixed through the rollout. `ms` is None while MS is inactive."""
     T, N = rollout.rewards.shape
     to_device = lambda x: torch.as_tensor(x, dtype=torch.float32).to(device)
-    value_of = lambda raw: agent.critic(agent.obs_norm(to_device(raw))).view(-1).cpu().numpy().astype(np.float64)
-    b = {"obs": to_device(rollout.obs.reshape(T * N, -1)), "actions": to_device(rollout.actions.reshape(T * N, -1))}
-    b["ms_drawn"] = torch.from_numpy(~rollout.use_agent.reshape(T * N)).to(device)
+    value_of = lambda raw: agent.critic(agent.obs_norm(to_device(raw))).view(-1).cpu().numpy().astype(float)
+    b = {"obs": to_device(rollout.obs.reshape(T * N, -1)), "actions": to_device(rollout.actions.reshape(T * N, -1)),
+         "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N)).to(device)}
     b["nobs"] = agent.obs_norm(b["obs"])  # the normaliser stays frozen through the update
     agent_mean = agent.actor_mean(b["nobs"])
     values = value_of(b["obs"]).reshape(T, N)
     # V of the state each step reached: the next step's, V(final obs) on truncation, 0 on termination
     next_values = np.concatenate([values[1:], value_of(rollout.last_obs)[None]])
     truncated = rollout.truncated_final
-    if truncated:
-        for (t, i), v in zip(truncated, value_of(np.stack(list(truncated.values())))):
-            next_values[t, i] = v
+    for (t, i), v in zip(truncated, value_of(np.stack(list(truncated.values()))) if truncated else ()):
+        next_values[t, i] = v
     next_values[rollout.terminations] = 0.0
     # GAE (Schulman et al.), as in PPO
     advantages, returns = compute_gae(rollout.rewards, values, next_values, rollout.dones, args.gamma,
@@ -692,26 +609,25 @@ def prepare_batch(agent, ms, rollout, std, args, device):
         b["behavior_lp"], b["behavior_mean"] = gaussian_logprob(b["actions"], agent_mean, std), agent_mean
     else:
         ms_mean = ms(b["nobs"])
-        b["behavior_lp"] = behavior_logprob(b["actions"], agent_mean, ms_mean, std, args.ms_p, ~b["ms_drawn"],
-                                            args.behavior_logprob)
+        b["behavior_lp"] = behavior_logprob(b["actions"], agent_mean, ms_mean, std, args.ms_p,
+                                            ~b["ms_drawn"], args.behavior_logprob)
         b["behavior_mean"] = torch.where(b["ms_drawn"][:, None], ms_mean, agent_mean)
     return b
 
-
 def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
     """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics."""
-    batch_size, act_dim = b["actions"].shape
+    (batch_size, act_dim), device = b["actions"].shape, b["actions"].device
     minibatch_size = batch_size // args.num_minibatches
     # Eq. 3.4's entropy S: a constant with a fixed std (no gradient), kept in the loss and logged (detail 1)
     entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
-    clipped = torch.zeros(2, device=b["actions"].device)  # clipped samples drawn by [agent, MS], all epochs
+    clipped = torch.zeros(2, device=device)  # clipped samples drawn by [agent, MS], over all epochs
     train_ms, ms_loss = ms is not None and len(ms_dataset) > 0, None
     if train_ms:
-        ms_states, ms_actions = (x.to(b["actions"].device) for x in ms_dataset.tensors())
+        ms_states, ms_actions = (x.to(device) for x in ms_dataset.tensors())
         ms_nstates = agent.obs_norm(ms_states)
     for epoch in range(args.update_epochs):
         perm = torch.randperm(batch_size)
-        epoch_log_ratio = torch.empty(batch_size, device=b["actions"].device)
+        epoch_log_ratio = torch.empty(batch_size, device=device)
         for start in range(0, batch_size, minibatch_size):
             idx = perm[start:start + minibatch_size]
             new_mean = agent.actor_mean(b["nobs"][idx])
@@ -735,7 +651,9 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
                 loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
             optimizer.zero_grad()
             loss.backward()
-            clip_grad_norms_([agent, ms] if train_ms else [agent], args.max_grad_norm)
+            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            if train_ms:
+                nn.utils.clip_grad_norm_(ms.parameters(), args.max_grad_norm)
             optimizer.step()
             epoch_log_ratio[idx] = log_ratio.detach()
         kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)  # Table 4's counts
@@ -746,13 +664,12 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
         l_e, mean_gap = penalty(agent.actor_mean(b["nobs"]), b["actions"], b["behavior_mean"])
     n_ms, (n_clipped_agent, n_clipped_ms) = int(b["ms_drawn"].sum()), clipped.tolist()
     return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
-            "approx_kl": kl.item(), "ms_loss": "" if ms_loss is None else ms_loss.item(),
-            "ms_trained": train_ms, "penalty": l_e.item(),
-            "penalty_mean_gap": mean_gap.item(), "ms_drawn": n_ms, "ms_sample_fraction": n_ms / batch_size,
-            "clipped_agent": n_clipped_agent, "clipped_ms": n_clipped_ms,
+            "approx_kl": kl.item(), "ms_loss": "" if ms_loss is None else ms_loss.item(), "ms_trained": train_ms,
+            "penalty": l_e.item(), "penalty_mean_gap": mean_gap.item(), "ms_drawn": n_ms,
+            "ms_sample_fraction": n_ms / batch_size, "clipped_agent": n_clipped_agent,
+            "clipped_ms": n_clipped_ms,
             "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
             "agent_clip_fraction": n_clipped_agent / max(1, (epoch + 1) * (batch_size - n_ms))}
-
 
 # progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
 TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learning_rate",
@@ -761,7 +678,6 @@ TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learn
         "penalty": "losses/penalty", "penalty_mean_gap": "losses/penalty_mean_gap", "ms_active": "ms/active",
         "ms_threshold": "ms/threshold", "ms_dataset_pairs": "ms/dataset_pairs", "ms_loss": "ms/loss",
         "ms_sample_fraction": "ms/sample_fraction", "ms_clip_share": "ms/clip_share"}
-
 
 def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
@@ -774,10 +690,6 @@ def train(args):
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir")
-    if args.track:
-        import wandb
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(run_dir)
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
@@ -786,14 +698,16 @@ def train(args):
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
     ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")  # for the update
 
     envs, first_obs = make_envs(args.env_id, args.num_envs, args.seed)
     agent = Agent(obs_dim, act_dim, args.norm_obs, low, high).to(device)
-    ms = make_ms(obs_dim, act_dim, ms_rng).to(device) if args.ms else None
+    ms = None
+    if args.ms:  # MS: the actor's architecture (Sec. 4), its weights from ms_rng; nn.Linear's own
+        with torch.random.fork_rng(devices=[]):  # default init draws from the main generator: restore it
+            ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng).to(device)
     # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
     params = list(agent.parameters()) + (list(ms.parameters()) if ms else [])
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
@@ -801,14 +715,14 @@ def train(args):
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
     ms_trained, ms_active_from, best_avg_return, interrupted = False, None, -math.inf, False
-    totals = dict.fromkeys(["ms_drawn", "actions_after_activation", "clipped", "ms_clipped"], 0)  # Table 4
+    table4 = np.zeros(4)  # after activation: MS-drawn actions, actions, clipped samples, MS-drawn clipped ones
     seconds, start_time = {"rollout": 0.0, "update": 0.0}, time.time()
     progress_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
     progress_csv = csv.DictWriter(progress_file, fieldnames=["global_step", "episodic_return", *TAGS])
     progress_csv.writeheader()
     from tqdm import tqdm
     bar = tqdm(total=num_iterations * batch_size, disable=not args.progress, unit="step", dynamic_ncols=True)
-    sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a run as Ctrl-C does
+    sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM acts as Ctrl-C does
     try:
         for iteration in range(1, num_iterations + 1):
             tick = time.time()
@@ -832,16 +746,14 @@ def train(args):
             agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
             seconds["update"] += time.time() - tick
 
-            if ms_active:  # Table 4's shares, after activation
-                totals["ms_drawn"] += stats["ms_drawn"]
-                totals["actions_after_activation"] += batch_size
-                totals["clipped"] += stats["clipped_agent"] + stats["clipped_ms"]
-                totals["ms_clipped"] += stats["clipped_ms"]
+            if ms_active:
+                table4 += [stats["ms_drawn"], batch_size, stats["clipped_agent"] + stats["clipped_ms"],
+                           stats["clipped_ms"]]
             sps = int(run.global_step / sum(seconds.values()))
-            row = {"global_step": run.global_step, "std": std, "sps": sps, "learning_rate": lr,
-                   "episodic_return": np.mean(rollout.episode_returns) if rollout.episode_returns else "",
-                   "ms_active": int(ms_active), "ms_threshold": run.threshold,
-                   "ms_dataset_pairs": len(ms_dataset or ()),
+            returns = rollout.episode_returns
+            row = {"global_step": run.global_step, "episodic_return": np.mean(returns) if returns else "",
+                   "std": std, "sps": sps, "learning_rate": lr, "ms_active": int(ms_active),
+                   "ms_threshold": run.threshold, "ms_dataset_pairs": len(ms_dataset or ()),
                    **{k: stats[k] for k in TAGS if k in stats}}
             progress_csv.writerow(row)
             progress_file.flush()
@@ -864,12 +776,11 @@ def train(args):
         env.close()
     copied = ("env_id", "exp_name", "seed", "total_timesteps", "std_preset", "ms_p", "behavior_logprob",
               "ms_threshold_mode")
-    summary = {**{k: getattr(args, k) for k in copied},
-               "global_step": run.global_step, "ms_enabled": args.ms, "run_name": run_name,
+    summary = {**{k: getattr(args, k) for k in copied}, "ms_enabled": args.ms, "run_name": run_name,
+               "global_step": run.global_step, "ms_active_from_step": ms_active_from,
                "ms_threshold": None if run.threshold is None else float(run.threshold),
-               "ms_active_from_step": ms_active_from, "ms_dataset_pairs": len(ms_dataset or ()),
-               "ms_sample_fraction": totals["ms_drawn"] / max(1, totals["actions_after_activation"]),
-               "ms_clip_share": totals["ms_clipped"] / max(1, totals["clipped"]),
+               "ms_dataset_pairs": len(ms_dataset or ()), "ms_sample_fraction": table4[0] / max(1, table4[1]),
+               "ms_clip_share": table4[3] / max(1, table4[2]),
                "final_avg_return": float(np.mean(run.recent_returns)) if run.recent_returns else None,
                "best_return": float(run.best_return) if run.episodes else None, "episodes": run.episodes,
                "sps": int(run.global_step / max(1e-9, sum(seconds.values()))),
@@ -886,7 +797,6 @@ def train(args):
     elif args.eval_episodes:
         summary["eval"] = run_evaluation(agent.cpu(), args, args.env_id, run_dir)
     return summary
-
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
