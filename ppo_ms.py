@@ -1,11 +1,11 @@
 """PPO with Model-Support (PPO_MS), in one file.
 
 Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support".
-PPO (CleanRL's continuous-action PPO) plus Model-Support (MS): a copy of the actor trained by MSE on
-the state-action pairs of high-return episodes (Dataset_MS, Eq. 4.1) that draws a share 1 - p of
-the actions (the mixture behaviour policy, Eq. 4.2); the clipped objective takes the ratio against
-that mixture (Eq. 4.3-4.4). Both sample with one fixed, decaying std (Table 1). After training MS is
-dropped and the agent is tested on noisy states (Sec. 7). "detail N": README, Implementation details.
+CleanRL's continuous-action PPO plus Model-Support (MS), a copy of the actor trained by MSE on the
+state-action pairs of high-return episodes (Eq. 4.1), which draws a share 1 - p of the actions (Eq.
+4.2); the clipped objective takes the ratio against that mixture (Eq. 4.3-4.4). Both sample with one
+fixed, decaying std (Table 1). The trained agent is tested on noisy states (Sec. 7). Comments cite
+the README's "Implementation details" as "detail N".
 
     python ppo_ms.py --env-id Ant-v4 --ms-threshold-factor 0.8    # PPO_MS
     python ppo_ms.py --env-id Ant-v4 --no-ms                      # plain PPO, same seed
@@ -23,6 +23,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -40,11 +41,11 @@ STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_
 MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)
 TRACKING_CAMERA = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Swimmer", "Walker2d")  # MuJoCo's "track"
 
+
 @dataclass
 class Args:
     exp_name: str = "ppo_ms"  # the name of this experiment (part of the default run name)
     seed: int = 1  # seed of torch, numpy, the envs; MS uses its own generator seeded from it
-    cuda: bool = False  # run the update on CUDA when available (64-unit nets are faster on the CPU)
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
     output_dir: str = "runs"  # folder holding the run folders
     run_name: Optional[str] = None  # run folder name (default {env_id}__{exp_name}__{seed}__{unix time})
@@ -91,6 +92,7 @@ class Args:
     capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
     video_episodes: int = 3  # how many of the test's episodes --capture-video records
 
+
 class UsageError(Exception):
     """Bad input: main() prints `error: <message>` and exits with code 2."""
 
@@ -100,23 +102,27 @@ def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
     """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps."""
     return max(std_min, round(std_init - decay_rate * (step // decay_freq), 6))
 
+
 def threshold_ms(best_return, factor):
     """Eq. 5.1: factor * best for best >= 0; never above best when best < 0."""
     return best_return - (1.0 - factor) * abs(best_return)
+
 
 def gaussian_logprob(action, mean, std):
     """log N(action; mean, std^2 I), summed over action dims."""
     z = (action - mean) / std
     return (-0.5 * z * z - math.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
+
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
-    """Eq. 4.2-4.3: log-density of the behaviour policy that drew `action`.
-    mixture: log(p N(a; mu_agent) + (1 - p) N(a; mu_ms)); selected: the drawing policy's."""
+    """Eq. 4.2-4.3, the behaviour policy's log-density: mixture, log(p N(a; mu_agent) + (1 - p)
+    N(a; mu_ms)); selected, the log-density of the policy that drew the action."""
     agent_lp, ms_lp = gaussian_logprob(action, agent_mean, std), gaussian_logprob(action, ms_mean, std)
     if mode == "selected":
         return torch.where(use_agent, agent_lp, ms_lp)
     log_p, log_1mp = math.log(p) if p > 0 else -math.inf, math.log1p(-p) if p < 1 else -math.inf
     return torch.logsumexp(torch.stack([agent_lp + log_p, ms_lp + log_1mp]), dim=0)
+
 
 def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     """Eq. 4.4 (Eq. 3.2 with the ratio of Eq. 4.3), as a loss to minimise. Returns (loss, log-ratio)."""
@@ -125,13 +131,14 @@ def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     surrogate = torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages)
     return -surrogate.mean(), log_ratio
 
+
 def ratio_stats(log_ratio, ms_drawn, clip_coef):
-    """CleanRL's approximate KL, (r - 1) - log r, from the log-ratio (finite where r underflows), and
-    Table 4's clipped samples (|r - 1| > clip_coef) as [drawn by the agent, drawn by MS] (detail 9)."""
+    """CleanRL's approximate KL from the log-ratio; Table 4's clipped samples, [agent's, MS's] (detail 9)."""
     ratio = log_ratio.exp()
     is_clipped = (ratio - 1).abs() > clip_coef
     counts = torch.stack([(is_clipped & ~ms_drawn).sum(), (is_clipped & ms_drawn).sum()])
     return ((ratio - 1) - log_ratio).mean(), counts
+
 
 def value_loss(new_value, old_value, returns, clip_coef, clip):
     """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does."""
@@ -141,14 +148,14 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
         loss = torch.max(loss, (clipped - returns) ** 2)
     return 0.5 * loss.mean()
 
+
 def penalty(actor_mean, actions, behavior_mean):
-    """Eq. 4.5: L^E, the MSE between the behaviour actions and the actor's mean actions; and its
-    std-free part, the mean squared gap between the actor's mean and the drawing policy's mean."""
+    """Eq. 4.5's L^E (behaviour actions against the actor's means) and its std-free part (detail 11)."""
     return ((actor_mean - actions) ** 2).mean(), ((actor_mean - behavior_mean) ** 2).mean()
 
+
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
-    """GAE over [T, N] arrays. next_values[t] is the value of the state step t reached
-    (V(final obs) on truncation, 0 on termination); dones[t] cuts the recursion."""
+    """GAE over [T, N] arrays; next_values[t] is V of the state step t reached, dones[t] cuts the sum."""
     advantages, last = np.zeros_like(rewards), np.zeros_like(rewards[0])
     for t in reversed(range(len(rewards))):
         delta = rewards[t] + gamma * next_values[t] - values[t]
@@ -156,16 +163,16 @@ def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
         advantages[t] = last
     return advantages, advantages + values
 
+
 def perturb_state(state, rng, noise):
-    """Sec. 7: additive U[-0.1, 0.1] or multiplicative U[0.9, 1.1] noise, element-wise on the raw
-    state [N, obs_dim]; `mixed` picks one of the two per env at every step."""
+    """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
     if noise == "none":
         return state
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
-    shape = (len(state), 1)
-    use_add = rng.random(shape) < 0.5 if noise == "mixed" else np.full(shape, noise == "add")
+    use_add = rng.random((len(state), 1)) < 0.5 if noise == "mixed" else noise == "add"
     return np.where(use_add, added, multiplied)
+
 
 def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
     """Running mean/var update from a batch's moments (Chan et al.); numpy or torch."""
@@ -176,8 +183,7 @@ def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
 
 # ----------------------------------------------------------------------------- networks
 class ObsNormalizer(nn.Module):
-    """Running mean/var of raw observations inside the model, shared by actor, critic and MS, updated
-    once per iteration after the update, frozen at evaluation, saved with the agent (detail 3)."""
+    """Running mean/var of raw observations, inside the model and shared by all nets (detail 3)."""
 
     def __init__(self, obs_dim, enabled=True):
         super().__init__()
@@ -193,9 +199,9 @@ class ObsNormalizer(nn.Module):
     def forward(self, raw_obs):
         return ((raw_obs - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-10, 10) if self.enabled else raw_obs
 
+
 def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
-    """Sec. 4: three Linear layers (64-64 hidden, orthogonal init), Tanh after each hidden layer, and
-    after the output for the actor and MS (mean action in [-1, 1])."""
+    """Sec. 4: three Linear layers (64-64 hidden), a Tanh after each but the critic's output."""
     def linear(n_in, n_out, std=math.sqrt(2)):
         layer = nn.Linear(n_in, n_out)
         nn.init.orthogonal_(layer.weight, std, generator=generator)
@@ -204,9 +210,9 @@ def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
     layers = [linear(obs_dim, 64), nn.Tanh(), linear(64, 64), nn.Tanh(), linear(64, out_dim, out_std)]
     return nn.Sequential(*layers, *([nn.Tanh()] if tanh_out else []))
 
+
 class Agent(nn.Module):
-    """Sec. 4's actor-critic with its observation normaliser and the env's action bounds
-    (low = high = None: the env's bounds are the policy's [-1, 1])."""
+    """Sec. 4's actor-critic, its normaliser, and the env's action bounds (None: they are [-1, 1])."""
 
     def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None):
         super().__init__()
@@ -220,20 +226,18 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def act(self, raw_obs):
-        """The env's action for raw observations ([obs_dim] or [N, obs_dim]): the mean action, the
-        normaliser frozen, clipped to [-1, 1] and rescaled to the env's bounds. Sec. 7's tester."""
-        mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).cpu().numpy()
+        """The env's action for raw observations: the mean action, clipped, rescaled (Sec. 7's tester)."""
+        mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).numpy()
         return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)
 
+
 def numpy_policy(actor, obs_norm):
-    """Speed code: a numpy copy of obs_norm + actor (or MS) for the rollout, where both are fixed (on
-    one small state numpy's calls cost a fraction of torch's). It refuses all but Linear-Tanh stacks."""
+    """Speed code: a numpy copy of obs_norm + a Linear-Tanh stack for the rollout, where both are fixed."""
     kinds = [type(m) for m in actor]
     if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
         raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
-    cpu = lambda t: t.detach().cpu().numpy().copy()
-    layers = [(cpu(m.weight).T.copy(), cpu(m.bias)) for m in actor[::2]]
-    mean, scale = cpu(obs_norm.mean), cpu(1.0 / torch.sqrt(obs_norm.var + 1e-8))
+    layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in actor[::2]]
+    mean, scale = obs_norm.mean.numpy().copy(), (1.0 / torch.sqrt(obs_norm.var + 1e-8)).numpy()
 
     def mean_action(raw_obs):
         x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs
@@ -245,9 +249,8 @@ def numpy_policy(actor, obs_norm):
 
 # ----------------------------------------------------------------------------- Dataset_MS
 class MSDataset:
-    """Dataset_MS (Alg. 1): whole episodes whose return reached threshold_MS, as (raw state, action
-    in [-1, 1]) pairs; FIFO over episodes, at most `max_pairs` pairs. It also keeps each env's
-    episode in progress, across rollouts, until it ends."""
+    """Dataset_MS (Alg. 1): (raw state, action) pairs of whole episodes whose return reached the
+    threshold, FIFO, at most `max_pairs`; and each env's episode in progress (detail 5)."""
 
     def __init__(self, max_pairs, num_envs):
         self.max_pairs, self.num_pairs = max_pairs, 0
@@ -269,8 +272,7 @@ class MSDataset:
         self.current[env_index] = ([], [])
         if episode_return < threshold or len(states) > self.max_pairs:
             return
-        states, actions = np.array(states, np.float32), np.array(actions, np.float32)
-        self.episodes.append((episode_return, states, actions))
+        self.episodes.append((episode_return, np.array(states, np.float32), np.array(actions, np.float32)))
         self.num_pairs += len(states)
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
@@ -289,23 +291,21 @@ def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
     return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
 
+
 def step_envs(envs, env_actions):
-    """Step every env; one whose episode ends is reset in the same step (so no fake transition
-    exists), its last observation returned in `final_obs` {env index: obs}."""
+    """Step every env; an ended episode resets in the same step, its last obs in `final_obs` {env: obs}."""
     obs, rewards, terminations, truncations, final_obs = [], [], [], [], {}
     for i, (env, action) in enumerate(zip(envs, env_actions)):
         o, r, term, trunc, _ = env.step(action)
         if term or trunc:
             final_obs[i], o = o, env.reset()[0]
-        obs.append(o)
-        rewards.append(r)
-        terminations.append(term)
-        truncations.append(trunc)
+        for column, value in zip((obs, rewards, terminations, truncations), (o, r, term, trunc)):
+            column.append(value)
     return np.stack(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
 
+
 class RewardScaler:
-    """CleanRL's reward normalisation: divide by the running std of the discounted return (which
-    restarts at every episode end), clip to +-10. Episode returns are recorded before it."""
+    """CleanRL's reward scaling: by the running std of the discounted return, clipped (detail 10)."""
 
     def __init__(self, num_envs, gamma):
         self.gamma, self.ret = gamma, np.zeros(num_envs)
@@ -315,11 +315,11 @@ class RewardScaler:
         ret, n = self.ret * self.gamma + rewards, len(rewards)
         batch_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
         batch_var = float(((ret - batch_mean) ** 2).sum()) / n
-        moments = merge_moments(self.mean, self.var, self.count, batch_mean, batch_var, n)
-        self.mean, self.var, self.count = moments
+        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, batch_mean, batch_var, n)
         ret[dones] = 0.0
         self.ret = ret
         return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
+
 
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
@@ -330,6 +330,7 @@ def to_env_action(policy_action, low, high):
 def std_params(args):
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
     return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
+
 
 def spaces_of(env_id):
     """(obs_dim, act_dim, low, high) of a Box-action env, or a UsageError."""
@@ -344,15 +345,17 @@ def spaces_of(env_id):
                          "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)")
     low, high = act.low.astype(np.float64), act.high.astype(np.float64)
     if np.all(low == -1.0) and np.all(high == 1.0):
-        low = high = None  # the policy's own range: no rescaling
+        return obs.shape[0], act.shape[0], None, None  # the policy's own range: no rescaling
     return obs.shape[0], act.shape[0], low, high
 
-# Every float flag must be finite; these must also lie in their interval
+
+# Every float flag must be finite; these flags must also lie in their interval
 INTERVALS = {"learning_rate": "(0, inf)", "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "clip_coef": "(0, inf)",
-             "ent_coef": "[0, inf)", "vf_coef": "[0, inf)", "max_grad_norm": "(0, inf)",
-             "target_kl": "(0, inf)", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)", "penalty_coef": "[0, inf)"}
-POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
-            "ms_dataset_size", "torch_threads", "video_episodes"]
+             "ent_coef": "[0, inf)", "vf_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "target_kl": "(0, inf)",
+             "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)", "penalty_coef": "[0, inf)",
+             "eval_episodes": "[0, inf)", **dict.fromkeys(["total_timesteps", "num_envs", "num_steps",
+             "num_minibatches", "update_epochs", "ms_dataset_size", "torch_threads", "video_episodes"], "(0, inf)")}
+
 
 def check_args(args):
     flag = lambda name: "--" + name.replace("_", "-")
@@ -365,20 +368,16 @@ def check_args(args):
             if not ((low <= value if interval[0] == "[" else low < value) and
                     (value <= high if interval[-1] == "]" else value < high)):
                 raise UsageError(f"{flag(f.name)} must lie in {interval}, got {value}")
-    for name in POSITIVE + ["eval_episodes"] * args.eval_only:
-        if getattr(args, name) <= 0:
-            raise UsageError(f"{flag(name)} must be positive, got {getattr(args, name)}")
-    if args.eval_episodes < 0:
-        raise UsageError(f"--eval-episodes must be >= 0 (0: no test), got {args.eval_episodes}")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
     if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
         raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
     if (args.num_envs * args.num_steps) % args.num_minibatches:
         raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide num_envs * num_steps")
-    if args.eval_only and not args.checkpoint:
-        raise UsageError("--eval-only needs --checkpoint PATH/agent.pt")
+    if args.eval_only and not (args.checkpoint and args.eval_episodes):
+        raise UsageError("--eval-only needs --checkpoint PATH/agent.pt and a positive --eval-episodes")
     if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
+
 
 def fixed_threshold(args):
     """Sec. 5.1: threshold_MS for the fixed mode, first match wins; None in dynamic mode."""
@@ -386,37 +385,37 @@ def fixed_threshold(args):
         return args.ms_threshold
     best = REFERENCE_BEST_RETURNS.get(args.env_id) if args.ppo_best_return is None else args.ppo_best_return
     if best is None:
-        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R (a --no-ms "
-                         "run's best_return), --ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
+        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R, "
+                         "--ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
     return threshold_ms(best, args.ms_threshold_factor)
+
 
 def code_version():
     """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
-    here = os.path.abspath(__file__)
+    git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
     try:
-        git = subprocess.run(["git", "-C", os.path.dirname(here), "rev-parse", "HEAD"], capture_output=True,
-                             text=True).stdout.strip()
+        commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
     except OSError:  # no git on this machine
-        git = ""
-    with open(here, "rb") as f:
-        return {"code_sha256": hashlib.sha256(f.read()).hexdigest(), "git_commit": git or None}
+        commit = None
+    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
+
 
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
     write(f"{path}.tmp")
     os.replace(f"{path}.tmp", path)
 
+
 def save_json(obj, path):
-    def write(tmp):
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=2)
-    atomic_save(write, path)
+    atomic_save(lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2)), path)
+
 
 def save_agent(path, agent, ms, args):
     bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}
     ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": agent.obs_dim,
             "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {})}
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
+
 
 def load_agent(path):
     """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
@@ -432,9 +431,8 @@ def load_agent(path):
 
 # ----------------------------------------------------------------------------- noisy testing (Sec. 7)
 def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episodes=0):
-    """Sec. 7: MS dropped, the agent acts with its mean action (normaliser frozen) while `noise`
-    perturbs every raw state; episode k starts from reset(seed + k). Returns (returns, lengths).
-    With `video_dir`, the first `video_episodes` episodes are also saved there as mp4."""
+    """Sec. 7: the agent (MS dropped) acts on noisy states; episode k starts from reset(seed + k) and
+    is filmed to video_dir when k < video_episodes (detail 12). Returns (returns, lengths)."""
     rng = np.random.default_rng(seed)
     camera = {"camera_name": "track"} if env_id.split("-")[0] in TRACKING_CAMERA else {}
     env = gym.make(env_id, **({"render_mode": "rgb_array", **camera} if video_dir else {}))
@@ -444,7 +442,7 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
         returns.append(0.0)
         lengths.append(0)
         while not done:
-            if k < video_episodes and video_dir:  # the frame of the state acted on
+            if video_dir and k < video_episodes:  # the frame of the state acted on
                 frames.append(env.render())
             obs, reward, terminated, truncated, _ = env.step(agent.act(perturb_state(obs[None], rng, noise))[0])
             returns[-1] += float(reward)
@@ -452,6 +450,7 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
             done = terminated or truncated
         if frames:  # named by the episode's row in eval.csv
             import imageio.v2 as imageio
+            os.makedirs(video_dir, exist_ok=True)
             path = os.path.join(video_dir, f"episode-{k}.mp4")
             imageio.mimwrite(path, frames, fps=env.metadata["render_fps"], macro_block_size=1)
             print(f"  {path}: return {returns[-1]:.2f}, {len(frames)} steps")
@@ -463,29 +462,25 @@ def run_evaluation(agent, args, env_id, run_dir):
     """Table 3: the noisy test's statistics into eval.json, every episode into eval.csv."""
     start, video_dir = time.time(), os.path.join(run_dir, "videos") if args.capture_video else None
     try:
-        if video_dir:
-            os.makedirs(video_dir, exist_ok=True)
         returns, lengths = evaluate(agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed,
                                     video_dir, args.video_episodes)
-    except Exception as e:  # no GL backend, or no video writer: MuJoCo and imageio raise several types
+    except Exception as e:  # no GL backend or no video writer: MuJoCo and imageio raise several types
         if not video_dir:
             raise
         raise UsageError(f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
                          f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})")
     r = np.array(returns)
-    stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise, "mean": float(r.mean()),
-             "std": float(r.std()), "median": float(np.median(r)), "max": float(r.max()),
-             "min": float(r.min()), "eval_seed": args.eval_seed, "wall_s": round(time.time() - start, 2),
-             **code_version()}
+    stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise, "mean": r.mean(), "std": r.std(),
+             "median": np.median(r), "max": r.max(), "min": r.min(), "eval_seed": args.eval_seed,
+             "wall_s": round(time.time() - start, 2), **code_version()}
     with open(os.path.join(run_dir, "eval.csv"), "w", newline="") as f:
-        rows = csv.writer(f)
-        rows.writerow(["episode", "return", "length"])
-        rows.writerows((k, repr(x), n) for k, (x, n) in enumerate(zip(returns, lengths)))
+        csv.writer(f).writerows([("episode", "return", "length"), *zip(range(len(r)), map(repr, returns), lengths)])
     save_json(stats, os.path.join(run_dir, "eval.json"))
     print(f"noisy test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {stats['wall_s']} s")
     for key in ("mean", "std", "median", "max", "min"):
         print(f"  {key:<7}{stats[key]:>12.2f}")
     return stats
+
 
 def evaluate_checkpoint(args):
     """--eval-only: test a saved agent, on its own env unless --env-id is given."""
@@ -495,10 +490,9 @@ def evaluate_checkpoint(args):
     env_id = args.env_id or ckpt["args"]["env_id"]
     obs_dim, act_dim, agent.low, agent.high = spaces_of(env_id)
     if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
-        raise UsageError(f"the checkpoint was saved for observation/action sizes {agent.obs_dim}/"
-                         f"{agent.act_dim}, but {env_id} has {obs_dim}/{act_dim}: pass the env it was trained on")
-    beside = os.path.dirname(args.checkpoint)
-    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else beside
+        raise UsageError(f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
+                         f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on")
+    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else os.path.dirname(args.checkpoint)
     os.makedirs(run_dir or ".", exist_ok=True)
     torch.set_num_threads(args.torch_threads)
     return run_evaluation(agent, args, env_id, run_dir or ".")
@@ -507,15 +501,14 @@ def evaluate_checkpoint(args):
 # ----------------------------------------------------------------------------- training: Alg. 1's two phases
 @dataclass
 class RunState:
-    """What carries over from one rollout to the next: each env's state and episode in progress."""
-    next_obs: np.ndarray
-    ep_return: np.ndarray
+    """What carries over from one rollout to the next."""
+    next_obs: np.ndarray  # each env's state
+    ep_return: np.ndarray  # each env's episode in progress
     ep_length: np.ndarray
     threshold: Optional[float]  # threshold_MS (None: dynamic mode before the first episode ends)
     global_step: int = 0
-    best_return: float = -math.inf
-    episodes: int = 0
-    recent_returns: deque = field(default_factory=lambda: deque(maxlen=10))
+    returns: list = field(default_factory=list)  # of every episode that ended, in order
+
 
 @dataclass
 class Rollout:
@@ -527,12 +520,11 @@ class Rollout:
     dones: np.ndarray  # terminated or truncated
     use_agent: np.ndarray  # Eq. 4.2's draw: True where the agent acted, False where MS did
     truncated_final: dict = field(default_factory=dict)  # {(t, i): final obs} where a time limit cut
-    episode_returns: list = field(default_factory=list)  # returns of the episodes that ended in it
     last_obs: Optional[np.ndarray] = None  # the state after the last step
 
+
 def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
-    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store; fill Dataset_MS.
-    `ms` is None while MS is inactive: then the agent draws every action."""
+    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (ms None: inactive)."""
     T, N = args.num_steps, len(envs)
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
@@ -562,37 +554,33 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         for i in np.flatnonzero(done) if final_obs else ():
             if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
                 r.truncated_final[(step, i)] = final_obs[i]
-            ended = run.ep_return[i]
-            run.episodes += 1
-            run.best_return = max(run.best_return, ended)
-            run.recent_returns.append(ended)
-            r.episode_returns.append(ended)
+            run.returns.append(run.ep_return[i])
             if writer:
-                writer.add_scalar("charts/episodic_return", ended, run.global_step + i)
+                writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
                 writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
             if ms_dataset is not None:
                 if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
-                    run.threshold = threshold_ms(run.best_return, args.ms_threshold_factor)
+                    run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
                     ms_dataset.drop_below(run.threshold)
                 # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
-                ms_dataset.end_episode(i, ended, run.threshold)
+                ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
             run.ep_return[i], run.ep_length[i] = 0.0, 0
         run.global_step += N
     r.last_obs = run.next_obs
     return r
 
+
 @torch.no_grad()
-def prepare_batch(agent, ms, rollout, std, args, device):
-    """The rollout as flat tensors, with values, GAE and the behaviour policy, in one batched pass:
-    agent, MS and normaliser were fixed through the rollout. `ms` is None while MS is inactive."""
+def prepare_batch(agent, ms, rollout, std, args):
+    """The rollout as flat tensors with values, GAE and the behaviour policy, in one batched pass."""
     T, N = rollout.rewards.shape
-    to_device = lambda x: torch.as_tensor(x, dtype=torch.float32).to(device)
-    value_of = lambda raw: agent.critic(agent.obs_norm(to_device(raw))).view(-1).cpu().numpy().astype(float)
-    b = {"obs": to_device(rollout.obs.reshape(T * N, -1)), "actions": to_device(rollout.actions.reshape(T * N, -1)),
-         "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N)).to(device)}
+    tensor = lambda x, *shape: torch.as_tensor(x.reshape(*shape), dtype=torch.float32)
+    value_of = lambda raw: agent.critic(agent.obs_norm(tensor(raw, -1, agent.obs_dim))).view(-1).numpy().astype(float)
+    b = {"obs": tensor(rollout.obs, T * N, -1), "actions": tensor(rollout.actions, T * N, -1),
+         "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N))}
     b["nobs"] = agent.obs_norm(b["obs"])  # the normaliser stays frozen through the update
     agent_mean = agent.actor_mean(b["nobs"])
-    values = value_of(b["obs"]).reshape(T, N)
+    values = value_of(rollout.obs).reshape(T, N)
     # V of the state each step reached: the next step's, V(final obs) on truncation, 0 on termination
     next_values = np.concatenate([values[1:], value_of(rollout.last_obs)[None]])
     truncated = rollout.truncated_final
@@ -602,8 +590,7 @@ def prepare_batch(agent, ms, rollout, std, args, device):
     # GAE (Schulman et al.), as in PPO
     advantages, returns = compute_gae(rollout.rewards, values, next_values, rollout.dones, args.gamma,
                                       args.gae_lambda)
-    b.update(advantages=to_device(advantages.reshape(-1)), returns=to_device(returns.reshape(-1)),
-             values=to_device(values.reshape(-1)))
+    b.update(advantages=tensor(advantages, -1), returns=tensor(returns, -1), values=tensor(values, -1))
     # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
     if ms is None:
         b["behavior_lp"], b["behavior_mean"] = gaussian_logprob(b["actions"], agent_mean, std), agent_mean
@@ -614,20 +601,21 @@ def prepare_batch(agent, ms, rollout, std, args, device):
         b["behavior_mean"] = torch.where(b["ms_drawn"][:, None], ms_mean, agent_mean)
     return b
 
+
 def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
     """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics."""
-    (batch_size, act_dim), device = b["actions"].shape, b["actions"].device
+    batch_size, act_dim = b["actions"].shape
     minibatch_size = batch_size // args.num_minibatches
     # Eq. 3.4's entropy S: a constant with a fixed std (no gradient), kept in the loss and logged (detail 1)
     entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
-    clipped = torch.zeros(2, device=device)  # clipped samples drawn by [agent, MS], over all epochs
+    clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs
     train_ms, ms_loss = ms is not None and len(ms_dataset) > 0, None
     if train_ms:
-        ms_states, ms_actions = (x.to(device) for x in ms_dataset.tensors())
+        ms_states, ms_actions = ms_dataset.tensors()
         ms_nstates = agent.obs_norm(ms_states)
     for epoch in range(args.update_epochs):
         perm = torch.randperm(batch_size)
-        epoch_log_ratio = torch.empty(batch_size, device=device)
+        epoch_log_ratio = torch.empty(batch_size)
         for start in range(0, batch_size, minibatch_size):
             idx = perm[start:start + minibatch_size]
             new_mean = agent.actor_mean(b["nobs"][idx])
@@ -639,8 +627,7 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
             # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
             pg_loss, log_ratio = clipped_policy_loss(new_logprob, b["behavior_lp"][idx], mb_advantages,
                                                      args.clip_coef)
-            v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,
-                                args.clip_vloss)
+            v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss)
             # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
             loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
             if args.penalty_coef:
@@ -651,25 +638,24 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
                 loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-            if train_ms:
-                nn.utils.clip_grad_norm_(ms.parameters(), args.max_grad_norm)
+            for net in (agent, ms) if train_ms else (agent,):
+                nn.utils.clip_grad_norm_(net.parameters(), args.max_grad_norm)
             optimizer.step()
             epoch_log_ratio[idx] = log_ratio.detach()
-        kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)  # Table 4's counts
+        kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)
         clipped += epoch_clipped
         if args.target_kl is not None and kl > args.target_kl:
             break
     with torch.no_grad():  # Eq. 4.5: penalty, the behaviour actions against the updated actor's means
         l_e, mean_gap = penalty(agent.actor_mean(b["nobs"]), b["actions"], b["behavior_mean"])
     n_ms, (n_clipped_agent, n_clipped_ms) = int(b["ms_drawn"].sum()), clipped.tolist()
-    return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
-            "approx_kl": kl.item(), "ms_loss": "" if ms_loss is None else ms_loss.item(), "ms_trained": train_ms,
-            "penalty": l_e.item(), "penalty_mean_gap": mean_gap.item(), "ms_drawn": n_ms,
-            "ms_sample_fraction": n_ms / batch_size, "clipped_agent": n_clipped_agent,
-            "clipped_ms": n_clipped_ms,
+    return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy, "approx_kl": kl.item(),
+            "ms_loss": "" if ms_loss is None else ms_loss.item(), "ms_trained": train_ms, "penalty": l_e.item(),
+            "penalty_mean_gap": mean_gap.item(), "ms_drawn": n_ms, "ms_sample_fraction": n_ms / batch_size,
+            "clipped_agent": n_clipped_agent, "clipped_ms": n_clipped_ms,
             "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
             "agent_clip_fraction": n_clipped_agent / max(1, (epoch + 1) * (batch_size - n_ms))}
+
 
 # progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
 TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learning_rate",
@@ -679,9 +665,10 @@ TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learn
         "ms_threshold": "ms/threshold", "ms_dataset_pairs": "ms/dataset_pairs", "ms_loss": "ms/loss",
         "ms_sample_fraction": "ms/sample_fraction", "ms_clip_share": "ms/clip_share"}
 
+
 def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
-    batch_size = args.num_steps * args.num_envs
+    batch_size, ms_trained, ms_active_from, best_avg_return = args.num_steps * args.num_envs, False, None, -math.inf
     num_iterations = args.total_timesteps // batch_size
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
@@ -692,31 +679,26 @@ def train(args):
         raise UsageError(f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir")
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(run_dir)
-    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     # Seeding: the agent draws from the global generators, everything MS adds from ms_rng (detail 6)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.torch_threads)
     ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")  # for the update
-
     envs, first_obs = make_envs(args.env_id, args.num_envs, args.seed)
-    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high).to(device)
-    ms = None
+    agent, ms = Agent(obs_dim, act_dim, args.norm_obs, low, high), None
     if args.ms:  # MS: the actor's architecture (Sec. 4), its weights from ms_rng; nn.Linear's own
         with torch.random.fork_rng(devices=[]):  # default init draws from the main generator: restore it
-            ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng).to(device)
+            ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
     # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
     params = list(agent.parameters()) + (list(ms.parameters()) if ms else [])
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
     ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
-    ms_trained, ms_active_from, best_avg_return, interrupted = False, None, -math.inf, False
     table4 = np.zeros(4)  # after activation: MS-drawn actions, actions, clipped samples, MS-drawn clipped ones
-    seconds, start_time = {"rollout": 0.0, "update": 0.0}, time.time()
+    seconds, start_time, interrupted = {"rollout": 0.0, "update": 0.0}, time.time(), False
     progress_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
     progress_csv = csv.DictWriter(progress_file, fieldnames=["global_step", "episodic_return", *TAGS])
     progress_csv.writeheader()
@@ -735,22 +717,21 @@ def train(args):
             ms_active = ms_trained
             ms_active_from = run.global_step if ms_active and ms_active_from is None else ms_active_from
             # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
+            episodes_before = len(run.returns)
             rollout = collect_rollout(envs, agent, ms if ms_active else None, ms_dataset, reward_scaler, run,
                                       std, args, ms_rng, writer)
             seconds["rollout"] += time.time() - tick
             tick = time.time()
             # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
-            batch = prepare_batch(agent, ms if ms_active else None, rollout, std, args, device)
+            batch = prepare_batch(agent, ms if ms_active else None, rollout, std, args)
             stats = update(agent, ms, optimizer, batch, ms_dataset, std, args, ms_rng)
             ms_trained = ms_trained or stats["ms_trained"]
             agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
             seconds["update"] += time.time() - tick
-
             if ms_active:
                 table4 += [stats["ms_drawn"], batch_size, stats["clipped_agent"] + stats["clipped_ms"],
                            stats["clipped_ms"]]
-            sps = int(run.global_step / sum(seconds.values()))
-            returns = rollout.episode_returns
+            returns, sps = run.returns[episodes_before:], int(run.global_step / sum(seconds.values()))
             row = {"global_step": run.global_step, "episodic_return": np.mean(returns) if returns else "",
                    "std": std, "sps": sps, "learning_rate": lr, "ms_active": int(ms_active),
                    "ms_threshold": run.threshold, "ms_dataset_pairs": len(ms_dataset or ()),
@@ -760,29 +741,28 @@ def train(args):
             for key, tag in TAGS.items():
                 if row[key] not in ("", None):
                     writer.add_scalar(tag, row[key], run.global_step)
-            avg_return = np.mean(run.recent_returns) if run.recent_returns else -math.inf
+            avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
             if args.save_best and avg_return > best_avg_return:
                 best_avg_return = avg_return
                 save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args)
             bar.update(batch_size)
             ms_state = "on" if ms_active else "off" if ms else "none"
-            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state} "
-                                f"{len(ms_dataset or ())} pairs")
+            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state}")
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here, and still write the agent and the summary
         interrupted = True
     signal.signal(signal.SIGTERM, sigterm)
     bar.close()
     for env in envs:
         env.close()
-    copied = ("env_id", "exp_name", "seed", "total_timesteps", "std_preset", "ms_p", "behavior_logprob",
-              "ms_threshold_mode")
+    copied = ["env_id", "exp_name", "seed", "total_timesteps", "std_preset", "ms_p", "behavior_logprob",
+              "ms_threshold_mode"]
     summary = {**{k: getattr(args, k) for k in copied}, "ms_enabled": args.ms, "run_name": run_name,
                "global_step": run.global_step, "ms_active_from_step": ms_active_from,
                "ms_threshold": None if run.threshold is None else float(run.threshold),
                "ms_dataset_pairs": len(ms_dataset or ()), "ms_sample_fraction": table4[0] / max(1, table4[1]),
                "ms_clip_share": table4[3] / max(1, table4[2]),
-               "final_avg_return": float(np.mean(run.recent_returns)) if run.recent_returns else None,
-               "best_return": float(run.best_return) if run.episodes else None, "episodes": run.episodes,
+               "final_avg_return": float(np.mean(run.returns[-10:])) if run.returns else None,
+               "best_return": float(max(run.returns)) if run.returns else None, "episodes": len(run.returns),
                "sps": int(run.global_step / max(1e-9, sum(seconds.values()))),
                "time_rollout_s": round(seconds["rollout"], 3), "time_update_s": round(seconds["update"], 3),
                "wall_s": round(time.time() - start_time, 2), "interrupted": interrupted, **code_version()}
@@ -795,8 +775,9 @@ def train(args):
     if interrupted:
         print(f"interrupted: saved agent.pt and summary.json in {run_dir}", file=sys.stderr)
     elif args.eval_episodes:
-        summary["eval"] = run_evaluation(agent.cpu(), args, args.env_id, run_dir)
+        summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir)
     return summary
+
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)

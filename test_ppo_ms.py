@@ -1,6 +1,8 @@
-"""Tests of ppo_ms.py: the paper's invariants (hypothesis where inputs vary), the files a run
-writes, bad input, noisy testing and interruption. `pytest` runs them in a few minutes."""
+"""Tests of ppo_ms.py: the paper's invariants (hypothesis where inputs vary), each step of Alg. 1
+checked inside the trainer's own phases, the files a run writes, bad input, noisy testing, videos
+and interruption. `pytest` runs them (and test_report.py) in about a minute and a half."""
 import csv
+import hashlib
 import json
 import math
 import os
@@ -17,8 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import ppo_ms
-from ppo_ms import (STD_PRESETS, Args, MSDataset, behavior_logprob, clipped_policy_loss, compute_gae,
-                    gaussian_logprob, make_mlp, perturb_state, std_schedule, threshold_ms)
+from ppo_ms import (STD_PRESETS, Agent, Args, MSDataset, RunState, behavior_logprob, clipped_policy_loss,
+                    collect_rollout, compute_gae, gaussian_logprob, make_mlp, penalty, perturb_state,
+                    prepare_batch, ratio_stats, std_schedule, threshold_ms, update)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # gymnasium: "v4 is out of date"
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -80,8 +83,8 @@ def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed
         for mode in ("mixture", "selected"):
             blp = behavior_logprob(actions, agent_mean, ms_mean, std, p, use_agent, mode)
             torch.testing.assert_close(blp, agent_lp, rtol=1e-5, atol=1e-4)
-            _, ratio = clipped_policy_loss(agent_lp, blp, torch.randn(batch, generator=gen), 0.2)
-            torch.testing.assert_close(ratio, torch.ones(batch), rtol=0, atol=1e-4)
+            _, log_ratio = clipped_policy_loss(agent_lp, blp, torch.randn(batch, generator=gen), 0.2)
+            torch.testing.assert_close(log_ratio.exp(), torch.ones(batch), rtol=0, atol=1e-4)
 
 
 @settings(max_examples=60, deadline=None)
@@ -183,9 +186,10 @@ def test_ms_dataset_gate_fifo_bound(lengths, max_pairs, threshold, seed):
 def test_ms_dataset_drop_below():
     data = MSDataset(100, 1)
     for ret in (1.0, 5.0, 3.0):
-        data.add(np.zeros((4, 2), np.float32), np.zeros((4, 1), np.float32), ret)
+        data.record(np.zeros((1, 2), np.float32), np.zeros((1, 1), np.float32))
+        data.end_episode(0, ret, -math.inf)
     data.drop_below(3.0)
-    assert [e[0] for e in data.episodes] == [5.0, 3.0] and len(data) == 8
+    assert [e[0] for e in data.episodes] == [5.0, 3.0] and len(data) == 2
 
 
 def test_dataset_episodes_are_whole_real_trajectories(tmp_path, monkeypatch):
@@ -297,6 +301,9 @@ def test_end_to_end_files(tmp_path, env_id):
     assert float(rows[-1]["ms_sample_fraction"]) > 0 and rows[-1]["ms_loss"] != ""
     ckpt = load_ckpt(run_dir)
     assert "ms" in ckpt and ckpt["args"]["env_id"] == env_id
+    with open(os.path.join(HERE, "ppo_ms.py"), "rb") as f:  # every record names the code that made it
+        sha256 = hashlib.sha256(f.read()).hexdigest()
+    assert summary["code_sha256"] == sha256 == json.loads((run_dir / "eval.json").read_text())["code_sha256"]
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -308,7 +315,24 @@ BAD_INPUT = [
     (["--num-steps", "0"], "--num-steps"),
     (["--total-timesteps", "-5"], "--total-timesteps"),
     (["--env-id", "Pendulum-v1"], "--ppo-best-return"),
-    (["--eval-episodes", "0"], "--eval-episodes"),
+    (["--eval-only", "--checkpoint", "x.pt", "--eval-episodes", "0"], "--eval-episodes"),
+    (["--eval-episodes", "-1"], "--eval-episodes"),
+    (["--std-init", "nan"], "--std-init"),
+    (["--std-decay-rate", "nan"], "--std-decay-rate"),
+    (["--std-min", "inf"], "--std-min"),
+    (["--ms-threshold", "nan"], "--ms-threshold"),
+    (["--ppo-best-return", "inf"], "--ppo-best-return"),
+    (["--ent-coef", "nan"], "--ent-coef"),
+    (["--ent-coef", "-0.1"], "--ent-coef"),
+    (["--vf-coef", "-1"], "--vf-coef"),
+    (["--penalty-coef", "-0.5"], "--penalty-coef"),
+    (["--max-grad-norm", "-1"], "--max-grad-norm"),
+    (["--max-grad-norm", "0"], "--max-grad-norm"),
+    (["--target-kl", "0"], "--target-kl"),
+    (["--learning-rate", "inf"], "--learning-rate"),
+    (["--gae-lambda", "nan"], "--gae-lambda"),
+    (["--ms-p", "nan"], "--ms-p"),
+    (["--std-decay-freq", "0"], "std schedule"),
     (["--gamma", "1.5"], "--gamma"),
     (["--no-ms", "--output-dir", "/proc/no/such/dir"], "--output-dir"),
     (["--eval-only"], "--checkpoint"),
@@ -367,16 +391,16 @@ def test_saved_agent_acts_identically_and_normaliser_is_frozen(tmp_path):
     with torch.no_grad():
         assert torch.equal(agent.mean_action(states), fresh.mean_action(states))
     before = {k: v.clone() for k, v in agent.obs_norm.state_dict().items()}
-    returns, lengths = ppo_ms.evaluate(agent, "Hopper-v4", 5, "mixed", 0, 3, None, None)
+    returns, lengths = ppo_ms.evaluate(agent, "Hopper-v4", 5, "mixed", 0)
     assert len(returns) == len(lengths) == 5
     assert all(torch.equal(before[k], v) for k, v in agent.obs_norm.state_dict().items())
-    assert ppo_ms.evaluate(agent, "Hopper-v4", 5, "mixed", 0, 3, None, None) == (returns, lengths)
+    assert ppo_ms.evaluate(agent, "Hopper-v4", 5, "mixed", 0) == (returns, lengths)
 
 
 def test_eval_only_writes_both_files(tmp_path, capsys):
     ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
     ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "7",
-                 "--eval-envs", "3", "--output-dir", str(tmp_path), "--run-name", "evaluated"])
+                 "--output-dir", str(tmp_path), "--run-name", "evaluated"])
     assert "median" in capsys.readouterr().out
     stats = json.loads((tmp_path / "evaluated" / "eval.json").read_text())
     with open(tmp_path / "evaluated" / "eval.csv") as f:
@@ -431,102 +455,396 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path / "stopped"))
 
 
-# ----------------------------------------------------------------------------- run_all.sh and report.py
-def run_all(tmp_path, **env):
-    env = {**os.environ, "PY": sys.executable, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg",
-           "OUT": str(tmp_path / "runs"), "RESULTS": str(tmp_path / "results"), **env}
-    return subprocess.run(["bash", os.path.join(HERE, "run_all.sh")], capture_output=True, text=True,
-                          env=env, timeout=600)
+# ----------------------------------------------------------------------------- Alg. 1, step by step, in the trainer's phases
+def constant_net(obs_dim, act_dim, value):
+    """An MS whose mean action is `value` in every state (the Linear-Tanh stack numpy_policy mirrors)."""
+    net = make_mlp(obs_dim, act_dim, 0.01, True)
+    with torch.no_grad():
+        net[-2].weight.zero_()
+        net[-2].bias.fill_(math.atanh(value))
+    return net
 
 
-def test_run_all_dry_run_prints_the_grid_and_starts_nothing(tmp_path):
-    r = run_all(tmp_path, DRY_RUN="1", SEEDS="2", QUESTIONS="1", SWEEP="1")
+def phase_setup(env_id="Hopper-v4", num_envs=2, seed=0, ms_value=None, max_episode_steps=None, **kw):
+    """What train() hands its phases: envs, a fresh agent (normaliser with some statistics), MS, args."""
+    args = Args(env_id=env_id, num_envs=num_envs, **{"num_steps": 256, "num_minibatches": 4, **kw})
+    torch.manual_seed(seed)
+    obs_dim, act_dim, low, high = ppo_ms.spaces_of(env_id)
+    make = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+    envs, obs = ppo_ms.make_envs(env_id, num_envs, seed, **make)
+    agent = Agent(obs_dim, act_dim, True, low, high)
+    agent.obs_norm.update(torch.as_tensor(obs, dtype=torch.float32).repeat(2, 1) * 1.5)
+    ms = None if ms_value is None else constant_net(obs_dim, act_dim, ms_value)
+    run = RunState(obs, np.zeros(num_envs), np.zeros(num_envs, dtype=int), args.ms_threshold)
+    return envs, agent, ms, run, args
+
+
+def test_eq_4_2_who_acts(tmp_path):
+    """About 1 - p of the actions come from MS, centred on MS's mean; the rest on the actor's."""
+    envs, agent, ms, run, args = phase_setup(ms_value=0.5, ms_p=0.7)
+    std = 0.01
+    r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        agent_mean = agent.mean_action(torch.from_numpy(r.obs)).numpy()
+    ms_drawn = ~r.use_agent
+    n, k = ms_drawn.size, ms_drawn.sum()
+    assert abs(k - n * 0.3) <= 4.5 * math.sqrt(n * 0.3 * 0.7)  # binomial(n, 1 - p)
+    np.testing.assert_allclose(r.actions[ms_drawn], 0.5, atol=5 * std)
+    np.testing.assert_allclose(r.actions[~ms_drawn], agent_mean[~ms_drawn], atol=5 * std)
+    assert np.abs(agent_mean[~ms_drawn] - 0.5).min() > 0.2  # the two means are far apart
+    # the executed actions are these, clipped to the bounds: the next state follows from them
+    env = gym.make("Hopper-v4").unwrapped
+    env.reset(seed=0)
+    s0 = r.obs[0, 0].astype(np.float64)
+    env.set_state(np.concatenate([[0.0], s0[:5]]), s0[5:])
+    np.testing.assert_allclose(env.step(np.clip(r.actions[0, 0], -1, 1))[0], r.obs[1, 0], atol=5e-3)
+
+
+@pytest.mark.parametrize("mode", ["mixture", "selected", "inactive"])
+def test_eq_4_3_denominator_is_the_behaviour_density(mode):
+    envs, agent, ms, run, args = phase_setup(ms_value=0.3, ms_p=0.8, behavior_logprob=mode)
+    ms = None if mode == "inactive" else ms
+    std = 0.2
+    r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(1))
+    b = prepare_batch(agent, ms, r, std, args, "cpu")
+    a = r.actions.reshape(-1, agent.act_dim).astype(np.float64)
+    obs = torch.from_numpy(r.obs.reshape(-1, agent.obs_dim))
+    with torch.no_grad():  # recomputed from the stored rollout, in float64 numpy
+        mu_agent = agent.mean_action(obs).double().numpy()
+    log_n = lambda mu: (-0.5 * ((a - mu) / std) ** 2 - math.log(std * math.sqrt(2 * math.pi))).sum(-1)
+    use_agent = r.use_agent.reshape(-1)
+    if mode == "inactive":
+        expected, drawer_mean = log_n(mu_agent), mu_agent
+    else:
+        mu_ms = np.full_like(mu_agent, 0.3)
+        if mode == "mixture":
+            expected = np.logaddexp(math.log(0.8) + log_n(mu_agent), math.log(0.2) + log_n(mu_ms))
+        else:
+            expected = np.where(use_agent, log_n(mu_agent), log_n(mu_ms))
+        drawer_mean = np.where(use_agent[:, None], mu_agent, mu_ms)
+        assert (~use_agent).sum() > 20
+    np.testing.assert_allclose(b["behavior_lp"].numpy(), expected, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(b["behavior_mean"].numpy(), drawer_mean, atol=1e-5)
+    np.testing.assert_array_equal(b["ms_drawn"].numpy(), ~use_agent)
+
+
+def test_eq_4_4_clipped_surrogate_values_and_gradient():
+    ratio = torch.tensor([0.5, 0.9, 1.1, 1.5, 0.5, 0.9, 1.1, 1.5], dtype=torch.float64)
+    advantages = torch.tensor([1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0], dtype=torch.float64)
+    behavior_lp = torch.full((8,), -2.0, dtype=torch.float64)
+    logprob = (behavior_lp + ratio.log()).requires_grad_()
+    loss, log_ratio = clipped_policy_loss(logprob, behavior_lp, advantages, 0.2)
+    # min(r A, clip(r, 0.8, 1.2) A) by hand: A > 0 takes the smaller, A < 0 the more negative
+    surrogate = [0.5, 0.9, 1.1, 1.2, -0.8, -0.9, -1.1, -1.5]
+    assert loss.item() == pytest.approx(-sum(surrogate) / 8)
+    torch.testing.assert_close(log_ratio.exp(), ratio)
+    loss.backward()
+    # d loss / d logprob = -r A / n where the unclipped term is the min, 0 where the clip binds
+    expected_grad = torch.tensor([-0.5, -0.9, -1.1, 0.0, 0.0, 0.9, 1.1, 1.5], dtype=torch.float64) / 8
+    torch.testing.assert_close(logprob.grad, expected_grad)
+
+
+def test_eq_4_1_ms_learns_the_stored_actions():
+    """Over updates, MS's MSE on Dataset_MS falls and its mean moves towards the stored actions."""
+    envs, agent, ms, run, args = phase_setup(learning_rate=3e-3, update_epochs=10, num_minibatches=8)
+    ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
+    ms_rng = torch.Generator().manual_seed(6)
+    r = collect_rollout(envs, agent, None, None, None, run, 0.3, args, ms_rng)
+    states = r.obs.reshape(-1, agent.obs_dim)
+    targets = np.where(states[:, :1] > np.median(states[:, 0]), 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
+    data = MSDataset(10_000, 1)
+    data.record(states[:, None], targets[:, None].astype(np.float32))
+    data.end_episode(0, 1.0, 0.0)
+    optimizer = torch.optim.Adam(list(agent.parameters()) + list(ms.parameters()), lr=3e-3, eps=1e-5)
+    ms_states, ms_actions = data.tensors()
+    mse = lambda: ((ms(agent.obs_norm(ms_states)) - ms_actions) ** 2).mean().item()
+    before = mse()
+    for _ in range(4):
+        b = prepare_batch(agent, None, r, 0.3, args, "cpu")
+        stats = update(agent, ms, optimizer, b, data, 0.3, args, ms_rng)
+    assert stats["ms_trained"] and stats["ms_loss"] != ""
+    assert mse() < 0.4 * before, (before, mse())
+
+
+def test_dataset_ms_holds_executed_actions_with_their_states():
+    envs, agent, _, run, args = phase_setup(num_envs=1, num_steps=512, ms_threshold=-1e9)
+    data = MSDataset(10_000, 1)
+    r = collect_rollout(envs, agent, None, data, None, run, 1.5, args, torch.Generator())
+    assert len(data.episodes) >= 2 and np.abs(r.actions).max() > 1.5  # std 1.5: many actions beyond the bounds
+    states, actions = (x.numpy() for x in data.tensors())
+    n = len(states)  # the stored episodes are the rollout's first n steps, in order
+    np.testing.assert_array_equal(states, r.obs[:n, 0])
+    np.testing.assert_array_equal(actions, np.clip(r.actions[:n, 0], -1.0, 1.0))
+    assert r.dones[n - 1, 0] and not r.dones[:n - 1, 0].all()
+
+
+@pytest.fixture(scope="module")
+def pendulum_rollout():
+    """InvertedPendulum with a 7-step time limit: episodes end both by falling and by the limit."""
+    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7, num_steps=96)
+    scaler = ppo_ms.RewardScaler(3, args.gamma)
+    r = collect_rollout(envs, agent, None, None, scaler, run, 0.8, args, torch.Generator())
+    truncated = r.dones & ~r.terminations
+    assert r.terminations.sum() >= 3 and truncated.sum() >= 3
+    return agent, r, args, scaler
+
+
+def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
+    agent, r, args, _ = pendulum_rollout
+    b = prepare_batch(agent, None, r, 0.8, args, "cpu")
+    value = lambda o: agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
+    adv, ret = b["advantages"].numpy().reshape(r.rewards.shape), b["returns"].numpy().reshape(r.rewards.shape)
+    T, N = r.rewards.shape
+    with torch.no_grad():
+        values = np.array([[value(r.obs[t, i]) for i in range(N)] for t in range(T)])
+        assert set(r.truncated_final) == set(zip(*np.nonzero(r.dones & ~r.terminations)))
+        for t, i in zip(*np.nonzero(r.dones)):  # a done step's advantage is its TD error alone
+            bootstrap = 0.0 if r.terminations[t, i] else value(r.truncated_final[(t, i)])
+            assert bootstrap != 0.0 or r.terminations[t, i]
+            assert adv[t, i] == pytest.approx(r.rewards[t, i] + args.gamma * bootstrap - values[t, i], abs=1e-4)
+        # value targets against a direct computation: GAE written out episode by episode
+        last = [value(o) for o in r.last_obs]
+        for i in range(N):
+            for t in range(T):
+                total, discount = 0.0, 1.0
+                for k in range(t, T):
+                    if r.terminations[k, i]:
+                        nxt = 0.0
+                    elif r.dones[k, i]:
+                        nxt = value(r.truncated_final[(k, i)])
+                    else:
+                        nxt = values[k + 1, i] if k + 1 < T else last[i]
+                    total += discount * (r.rewards[k, i] + args.gamma * nxt - values[k, i])
+                    if r.dones[k, i]:
+                        break
+                    discount *= args.gamma * args.gae_lambda
+                assert ret[t, i] == pytest.approx(total + values[t, i], abs=1e-4)
+
+
+def test_reward_scaling_restarts_at_every_episode_end(pendulum_rollout):
+    _, r, args, scaler = pendulum_rollout
+    ret = np.zeros(r.rewards.shape[1])
+    for done in r.dones:  # InvertedPendulum pays 1 per step
+        ret = ret * args.gamma + 1.0
+        ret[done] = 0.0
+    np.testing.assert_allclose(scaler.ret, ret)
+    # and each scaled reward is 1 / sqrt(var) of those discounted returns so far, clipped
+    assert np.all(r.rewards > 0) and np.all(r.rewards <= 10.0)
+
+
+def test_obs_normaliser_updates_once_per_iteration_after_the_update(tmp_path, monkeypatch):
+    seen, calls = [], []
+    real_update, real_norm_update = ppo_ms.update, ppo_ms.ObsNormalizer.update
+
+    def watched_update(agent, *a):
+        count = agent.obs_norm.count.item()
+        stats = real_update(agent, *a)
+        seen.append((count, agent.obs_norm.count.item()))
+        return stats
+
+    def watched_norm_update(self, raw_obs):
+        calls.append(raw_obs.clone())
+        real_norm_update(self, raw_obs)
+    monkeypatch.setattr(ppo_ms, "update", watched_update)
+    monkeypatch.setattr(ppo_ms.ObsNormalizer, "update", watched_norm_update)
+    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
+    batch = 2 * 64
+    assert len(calls) == len(seen) == 4 and all(len(c) == batch for c in calls)
+    for k, (before, after) in enumerate(seen):  # the update saw the statistics of the rollouts before it
+        assert before == after == pytest.approx(1e-4 + k * batch)
+    run_dir = tmp_path / "run"
+    agent, _ = ppo_ms.load_agent(str(run_dir / "agent.pt"))
+    rows = load_progress(run_dir)
+    assert agent.obs_norm.count.item() == pytest.approx(1e-4 + 4 * batch) and len(rows) == 4
+
+
+def test_std_schedule_runs_on_env_steps_in_a_run(tmp_path):
+    ppo_ms.train(tiny_args(tmp_path, total_timesteps=1024, std_decay_freq=300, std_decay_rate=0.1))
+    rows = load_progress(tmp_path / "run")
+    # iterations start at env steps 0, 128, ..., 896: floor(step / 300) = 0 0 0 1 1 2 2 2
+    assert [float(r["std"]) for r in rows] == [0.6, 0.6, 0.6, 0.5, 0.5, 0.4, 0.4, 0.4]
+
+
+def test_dynamic_threshold_drops_what_falls_below(tmp_path, monkeypatch):
+    made, ended = [], []
+
+    class Recorded(MSDataset):
+        def __init__(self, *a):
+            super().__init__(*a)
+            made.append(self)
+
+        def end_episode(self, env_index, episode_return, threshold):
+            ended.append((float(episode_return), threshold))
+            super().end_episode(env_index, episode_return, threshold)
+    monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
+    s = ppo_ms.train(tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8, total_timesteps=1024))
+    final = threshold_ms(s["best_return"], 0.8)
+    assert s["ms_threshold"] == pytest.approx(final)
+    best = -math.inf
+    for ret, threshold in ended:  # each episode met Eq. 5.1 on the best return up to and including it
+        best = max(best, ret)
+        assert threshold == pytest.approx(threshold_ms(best, 0.8))
+    kept = sorted(e[0] for e in made[0].episodes)
+    assert kept == sorted(ret for ret, _ in ended if ret >= final)  # the whole dataset is above the last one
+    assert any(threshold <= ret < final for ret, threshold in ended)  # some were stored, then dropped
+
+
+def test_table_4_counts_clipped_samples_by_drawing_policy():
+    envs, agent, ms, run, args = phase_setup(ms_value=0.9, ms_p=0.7, behavior_logprob="selected",
+                                             update_epochs=1)
+    std = 0.05
+    r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(2))
+    b = prepare_batch(agent, ms, r, std, args, "cpu")
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-5, eps=1e-5)
+    stats = update(agent, None, optimizer, b, None, std, args, None)
+    n_ms = int((~r.use_agent).sum())
+    assert n_ms > 50 and stats["clipped_ms"] == n_ms  # far from the actor: every MS-drawn ratio is ~0
+    assert stats["clipped_agent"] < 0.05 * (r.use_agent.sum())
+    assert stats["ms_clip_share"] == pytest.approx(n_ms / (n_ms + stats["clipped_agent"]))
+    log_ratio = torch.tensor([0.0, 0.5, -0.5, 0.1, 0.3])
+    ms_drawn = torch.tensor([False, False, True, True, True])
+    kl, counts = ratio_stats(log_ratio, ms_drawn, 0.2)
+    assert counts.tolist() == [1, 2]
+
+
+def test_approx_kl_is_finite_where_the_ratio_underflows():
+    # std 0.01 and a 0.1 gap between the means: the ratio of an MS-drawn action is exp(-50) or less
+    a, agent_mean, ms_mean = torch.zeros(1, 1), torch.full((1, 1), 0.1), torch.zeros(1, 1)
+    log_ratio = gaussian_logprob(a, agent_mean, 0.01) - gaussian_logprob(a, ms_mean, 0.01)
+    log_ratio = torch.cat([log_ratio * 20, torch.zeros(1)])  # and one far beyond float32's range
+    kl, _ = ratio_stats(log_ratio, torch.tensor([True, False]), 0.2)
+    assert math.isfinite(kl.item()) and kl.item() == pytest.approx((-1 - log_ratio[0].item()) / 2)
+
+
+def test_eq_4_5_penalty_on_a_constructed_batch():
+    actor_mean = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    actions = torch.tensor([[1.0, 0.0], [1.0, 3.0]])
+    behavior_mean = torch.tensor([[0.5, 0.0], [1.0, 2.0]])
+    l_e, gap = penalty(actor_mean, actions, behavior_mean)
+    assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4) and gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
+
+
+def test_penalty_columns_in_progress(tmp_path):
+    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
+    rows = load_progress(tmp_path / "run")
+    for row in rows:  # L^E holds std^2 per dimension plus the gap; the gap is std-free
+        assert float(row["penalty"]) > 0.5 * float(row["std"]) ** 2 > float(row["penalty_mean_gap"]) >= 0
+
+
+# ----------------------------------------------------------------------------- Sec. 7: who acts in the test
+class RecordingEnv(gym.Wrapper):
+    steps = []
+
+    def step(self, action):
+        RecordingEnv.steps.append((self.env.unwrapped._get_obs().copy(), np.array(action)))
+        return self.env.step(action)
+
+
+@pytest.mark.parametrize("noise", ["none", "add", "mul"])
+def test_sec_7_the_test_acts_with_the_agents_mean_action(tmp_path, monkeypatch, noise):
+    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
+    agent, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+    assert "ms" in ckpt  # MS was saved, and the test does not use it
+    make = gym.make
+    monkeypatch.setattr(ppo_ms.gym, "make", lambda *a, **k: RecordingEnv(make(*a, **k)))
+    RecordingEnv.steps = []
+    perturbed = []
+    real_perturb = ppo_ms.perturb_state
+    monkeypatch.setattr(ppo_ms, "perturb_state", lambda s, rng, n: perturbed.append(real_perturb(s, rng, n))
+                        or perturbed[-1])
+    returns, _ = ppo_ms.evaluate(agent, "Hopper-v4", 2, noise, 0)
+    raw = np.array([s for s, _ in RecordingEnv.steps])
+    actions = np.array([a for _, a in RecordingEnv.steps])
+    seen = np.concatenate(perturbed)
+    assert len(raw) == len(seen) > 10
+    with torch.no_grad():  # the env got the actor's mean action of the state it was shown, clipped
+        mean = [agent.mean_action(torch.as_tensor(x[None], dtype=torch.float32)).numpy()[0] for x in seen]
+    np.testing.assert_array_equal(actions, np.clip(mean, -1, 1))
+    np.testing.assert_array_equal(actions, np.concatenate([agent.act(x[None]) for x in seen]))
+    if noise == "none":
+        np.testing.assert_array_equal(seen, raw)
+    elif noise == "add":
+        moved = seen - raw
+        assert np.abs(moved).max() <= 0.1 + 1e-9 and np.abs(moved).mean() > 0.03
+    else:
+        ratio = seen[raw != 0] / raw[raw != 0]
+        assert np.all((ratio >= 0.9 - 1e-9) & (ratio <= 1.1 + 1e-9)) and np.abs(ratio - 1).mean() > 0.03
+    assert ppo_ms.evaluate(agent, "Hopper-v4", 2, noise, 0)[0] == returns  # nothing sampled
+
+
+def test_noise_is_uniform_over_its_whole_range():
+    rng = np.random.default_rng(1)
+    state = np.full((20000, 1), 2.0)
+    added = perturb_state(state, rng, "add") - state
+    factor = perturb_state(state, rng, "mul") / state
+    for x, low in ((added, -0.1), (factor - 1.0, -0.1)):
+        assert x.min() >= low - 1e-12 and x.max() <= -low + 1e-12
+        assert x.std() == pytest.approx(0.2 / math.sqrt(12), rel=0.03)  # U[-0.1, 0.1]'s std, not 0
+        assert abs(x.mean()) < 0.003
+
+
+# ----------------------------------------------------------------------------- speed code against its reference
+@settings(max_examples=20, deadline=None)
+@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6))
+def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed):
+    gen = torch.Generator().manual_seed(seed)
+    agent = Agent(obs_dim, act_dim)
+    agent.obs_norm.update(torch.randn(50, obs_dim, generator=gen) * 3 + 1)
+    with torch.no_grad():
+        for p in agent.actor_mean.parameters():
+            p.add_(torch.randn(p.shape, generator=gen) * 0.1)  # as training moves them
+    states = (torch.randn(32, obs_dim, generator=gen) * 4).numpy()
+    with torch.no_grad():
+        reference = agent.mean_action(torch.from_numpy(states)).numpy()
+    np.testing.assert_allclose(ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)(states), reference, atol=1e-6)
+
+
+def test_numpy_policy_refuses_other_architectures():
+    agent = Agent(4, 2)
+    with pytest.raises(ValueError, match="Linear-Tanh"):
+        ppo_ms.numpy_policy(agent.critic, agent.obs_norm)  # no Tanh on its output
+    with pytest.raises(ValueError, match="Linear-Tanh"):
+        ppo_ms.numpy_policy(torch.nn.Sequential(torch.nn.Linear(4, 2), torch.nn.ReLU()), agent.obs_norm)
+
+
+# ----------------------------------------------------------------------------- using a trained agent
+def test_eval_episodes_zero_means_no_test(tmp_path):
+    r = run_cli("--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
+                "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path), "--run-name", "r",
+                "--no-progress")
     assert r.returncode == 0, r.stderr
-    commands = [line for line in r.stdout.splitlines() if line and not line.startswith("#")]
-    runs = [c for c in commands if "ppo_ms.py" in c]
-    # 4 envs x 2 seeds x (PPO, PPO_MS) + Hopper's 2 x (weak PPO, selected, dynamic, weak MS) + 20 sweep factors x 2
-    assert len(runs) == 4 * 2 * 2 + 2 * 4 + 20 * 2
-    assert sum("--no-ms" in c for c in runs) == 4 * 2 + 2
-    assert all("--ppo-best-return $(" in c for c in runs if "--exp-name ppo_ms" in c and "dynamic" not in c)
-    assert commands[-1].endswith(f"--out {tmp_path / 'results'}")
-    assert not (tmp_path / "runs").exists()
+    assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
 
 
-def test_run_all_quick_end_to_end(tmp_path):
-    start = time.time()
-    r = run_all(tmp_path, QUICK="1")
-    assert r.returncode == 0, r.stderr
-    assert time.time() - start < 180
-    for env_id in ("Hopper-v4", "BipedalWalker-v3"):
-        for method in ("ppo", "ppo_ms"):
-            run_dir = tmp_path / "runs" / f"{env_id}__{method}__standard__s1"
-            assert (run_dir / "summary.json").is_file() and (run_dir / "eval.json").is_file(), run_dir
-        ms_summary = json.loads((tmp_path / "runs" / f"{env_id}__ppo_ms__standard__s1" / "summary.json").read_text())
-        ppo_summary = json.loads((tmp_path / "runs" / f"{env_id}__ppo__standard__s1" / "summary.json").read_text())
-        assert ms_summary["ms_threshold"] == pytest.approx(threshold_ms(ppo_summary["best_return"], 0.8))
-    for name in ("curves.png", "violins.png", "penalty.png", "results.md"):
-        assert (tmp_path / "results" / name).stat().st_size > 0, name
-    # resumable: a second call finds every run done and starts none
-    again = run_all(tmp_path, QUICK="1")
-    assert again.returncode == 0 and " steps, final avg return" not in again.stdout
+def test_capture_video_records_the_scored_episode(tmp_path, capsys):
+    import imageio_ffmpeg
+    ppo_ms.train(tiny_args(tmp_path, ms=False))
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "2",
+                 "--capture-video", "--video-episodes", "1", "--eval-noise", "none"])
+    out = capsys.readouterr().out
+    video = tmp_path / "run" / "videos" / "episode-0.mp4"
+    assert video.stat().st_size > 0 and not (tmp_path / "run" / "videos" / "episode-1.mp4").exists()
+    with open(tmp_path / "run" / "eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert imageio_ffmpeg.count_frames_and_secs(str(video))[0] == int(rows[0]["length"])  # a frame per step
+    assert f"episode-0.mp4: return {float(rows[0]['return']):.2f}" in out
 
 
-def write_fake_run(root, env_id, exp_name, seed, final, returns, eval_returns):
-    run_dir = root / f"{env_id}__{exp_name}__s{seed}"
-    run_dir.mkdir(parents=True)
-    summary = {"env_id": env_id, "exp_name": exp_name, "seed": seed, "std_preset": "standard", "global_step": 3000,
-               "final_avg_return": final, "best_return": max(returns), "ms_sample_fraction": 0.05 * seed,
-               "ms_clip_share": 0.1 * seed, "ms_active_from_step": 1000 * seed, "interrupted": False}
-    (run_dir / "summary.json").write_text(json.dumps(summary))
-    with open(run_dir / "progress.csv", "w") as f:
-        f.write("global_step,episodic_return,penalty\n")
-        for k, ret in enumerate(returns):
-            f.write(f"{1000 * (k + 1)},{ret},{0.1 / (k + 1)}\n")
-    with open(run_dir / "eval.csv", "w") as f:
-        f.write("episode,return,length\n" + "".join(f"{k},{r!r},10\n" for k, r in enumerate(eval_returns)))
-    (run_dir / "eval.json").write_text(json.dumps({"noise": "mixed"}))
+def test_readme_act_example_runs_as_written(tmp_path):
+    ppo_ms.train(tiny_args(tmp_path, ms=False))
+    with open(os.path.join(HERE, "README.md")) as f:
+        readme = f.read()
+    code = readme.split("<!-- act example -->")[1].split("```python")[1].split("```")[0]
+    assert "load_agent" in code and "agent.act(" in code
+    path = code.split('load_agent("')[1].split('"')[0]
+    namespace = {}
+    exec(code.replace(path, str(tmp_path / "run" / "agent.pt")), namespace)
+    assert namespace["steps"] > 0
 
 
-def test_report_tables_match_direct_computation(tmp_path):
-    import report
-    from scipy import stats as sps
-    finals = {"ppo": [10.0, 30.0, 20.0, 100.0], "ppo_ms": [15.0, 25.0, 35.0, 45.0]}
-    evals = {}
-    for method, values in finals.items():
-        for seed, final in enumerate(values, start=1):
-            e = [final + k for k in range(5)]
-            evals.setdefault(method, []).extend(e)
-            write_fake_run(tmp_path / "runs", "Hopper-v4", method, seed, final, [1.0, final, 2.0], e)
-    lines = report.write_report(report.load_runs(str(tmp_path / "runs")), str(tmp_path / "out"))
-    text = (tmp_path / "out" / "results.md").read_text()
-    row = lambda method: next(l for l in lines if l.startswith(f"| Hopper-v4 | {method} |"))
-    ppo_row, ms_row = row("PPO"), row("PPO_MS")
-    assert float(ppo_row.split("|")[5]) == pytest.approx(25.0)  # IQM of 10, 20, 30, 100: mean of 20 and 30
-    assert float(ms_row.split("|")[5]) == pytest.approx(sps.trim_mean(finals["ppo_ms"], 0.25))
-    assert float(ppo_row.split("|")[7]) == 1450.77 and float(ms_row.split("|")[7]) == 2270.31  # the paper's
-    assert ms_row.split("|")[8].strip() == "+5.0, -5.0, +15.0, -55.0"  # PPO_MS minus PPO, seed by seed
-    low, high = (float(x) for x in ppo_row.split("|")[6].strip(" []").split(","))
-    assert 10.0 <= low <= 25.0 <= high <= 100.0
-    table3 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS | 20 |")][0].split("|")
-    x = np.array(evals["ppo_ms"])
-    assert [float(v) for v in table3[5:10]] == pytest.approx([x.mean(), x.std(), np.median(x), x.max(), x.min()], abs=0.05)
-    table4 = [l for l in lines if l.startswith("| Hopper-v4 | PPO_MS (4 of 4 seeds active) |")][0]
-    assert "12.50%" in table4 and "87.50%" in table4 and "25.00%" in table4  # mean of 0.05..0.20; 0.1..0.4
-    assert "1000, 2000, 3000, 4000" in table4 and "paper" in text
-    for name in ("curves.png", "violins.png", "penalty.png"):
-        assert (tmp_path / "out" / name).stat().st_size > 0
-    assert report.best_return(report.load_runs(str(tmp_path / "runs")), "Hopper-v4", "standard", "ppo") == 100.0
-
-
-def test_report_questions_table(tmp_path):
-    import report
-    for method, finals in (("ppo", [1.0, 2.0]), ("ppo_ms", [3.0, 4.0]), ("ppo_ms_dynamic", [5.0, 7.0])):
-        for seed, final in enumerate(finals, start=1):
-            write_fake_run(tmp_path / "runs", "Hopper-v4", method, seed, final, [final], [final, final + 2])
-    lines = report.write_report(report.load_runs(str(tmp_path / "runs")), str(tmp_path / "out"))
-    start = lines.index("## The study's questions")
-    rows = [l for l in lines[start:] if l.startswith("| Hopper-v4 |")]
-    assert [r.split("|")[2].strip() for r in rows] == ["PPO", "PPO_MS", "PPO_MS dynamic"]
-    dynamic = rows[2].split("|")
-    assert float(dynamic[4]) == 6.0 and float(dynamic[6]) == 7.0 and dynamic[7].strip() == "7.50%"
-    assert (tmp_path / "out" / "questions.png").stat().st_size > 0
+def test_value_loss_is_half_the_clipped_mse():
+    new, old, returns = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.9]), torch.tensor([2.0, 1.0, 2.5])
+    # unclipped: 0.5 * mean((new - R)^2); clipped: the worse of that and old + clip(new - old, +-0.2)
+    assert ppo_ms.value_loss(new, old, returns, 0.2, False).item() == pytest.approx(0.5 * (1 + 1 + 0.25) / 3)
+    assert ppo_ms.value_loss(new, old, returns, 0.2, True).item() == pytest.approx(0.5 * (1.8**2 + 1 + 0.4**2) / 3)
