@@ -41,7 +41,6 @@ STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_
 MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)
 TRACKING_CAMERA = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Swimmer", "Walker2d")  # MuJoCo's "track"
 
-
 @dataclass
 class Args:
     exp_name: str = "ppo_ms"  # the name of this experiment (part of the default run name)
@@ -92,7 +91,6 @@ class Args:
     capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
     video_episodes: int = 3  # how many of the test's episodes --capture-video records
 
-
 class UsageError(Exception):
     """Bad input: main() prints `error: <message>` and exits with code 2."""
 
@@ -102,17 +100,14 @@ def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
     """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps."""
     return max(std_min, round(std_init - decay_rate * (step // decay_freq), 6))
 
-
 def threshold_ms(best_return, factor):
     """Eq. 5.1: factor * best for best >= 0; never above best when best < 0."""
     return best_return - (1.0 - factor) * abs(best_return)
-
 
 def gaussian_logprob(action, mean, std):
     """log N(action; mean, std^2 I), summed over action dims."""
     z = (action - mean) / std
     return (-0.5 * z * z - math.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-
 
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
     """Eq. 4.2-4.3, the behaviour policy's log-density: mixture, log(p N(a; mu_agent) + (1 - p)
@@ -123,7 +118,6 @@ def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
     log_p, log_1mp = math.log(p) if p > 0 else -math.inf, math.log1p(-p) if p < 1 else -math.inf
     return torch.logsumexp(torch.stack([agent_lp + log_p, ms_lp + log_1mp]), dim=0)
 
-
 def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     """Eq. 4.4 (Eq. 3.2 with the ratio of Eq. 4.3), as a loss to minimise. Returns (loss, log-ratio)."""
     log_ratio = logprob - behavior_lp
@@ -131,14 +125,12 @@ def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     surrogate = torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages)
     return -surrogate.mean(), log_ratio
 
-
 def ratio_stats(log_ratio, ms_drawn, clip_coef):
     """CleanRL's approximate KL from the log-ratio; Table 4's clipped samples, [agent's, MS's] (detail 9)."""
     ratio = log_ratio.exp()
     is_clipped = (ratio - 1).abs() > clip_coef
     counts = torch.stack([(is_clipped & ~ms_drawn).sum(), (is_clipped & ms_drawn).sum()])
     return ((ratio - 1) - log_ratio).mean(), counts
-
 
 def value_loss(new_value, old_value, returns, clip_coef, clip):
     """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does."""
@@ -148,11 +140,9 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
         loss = torch.max(loss, (clipped - returns) ** 2)
     return 0.5 * loss.mean()
 
-
 def penalty(actor_mean, actions, behavior_mean):
     """Eq. 4.5's L^E (behaviour actions against the actor's means) and its std-free part (detail 11)."""
     return ((actor_mean - actions) ** 2).mean(), ((actor_mean - behavior_mean) ** 2).mean()
-
 
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
     """GAE over [T, N] arrays; next_values[t] is V of the state step t reached, dones[t] cuts the sum."""
@@ -163,7 +153,6 @@ def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
         advantages[t] = last
     return advantages, advantages + values
 
-
 def perturb_state(state, rng, noise):
     """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
     if noise == "none":
@@ -172,7 +161,6 @@ def perturb_state(state, rng, noise):
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
     use_add = rng.random((len(state), 1)) < 0.5 if noise == "mixed" else noise == "add"
     return np.where(use_add, added, multiplied)
-
 
 def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
     """Running mean/var update from a batch's moments (Chan et al.); numpy or torch."""
@@ -197,8 +185,9 @@ class ObsNormalizer(nn.Module):
         self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *moments)
 
     def forward(self, raw_obs):
-        return ((raw_obs - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-10, 10) if self.enabled else raw_obs
-
+        if not self.enabled:
+            return raw_obs
+        return ((raw_obs - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-10.0, 10.0)
 
 def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
     """Sec. 4: three Linear layers (64-64 hidden), a Tanh after each but the critic's output."""
@@ -209,7 +198,6 @@ def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
         return layer
     layers = [linear(obs_dim, 64), nn.Tanh(), linear(64, 64), nn.Tanh(), linear(64, out_dim, out_std)]
     return nn.Sequential(*layers, *([nn.Tanh()] if tanh_out else []))
-
 
 class Agent(nn.Module):
     """Sec. 4's actor-critic, its normaliser, and the env's action bounds (None: they are [-1, 1])."""
@@ -229,7 +217,6 @@ class Agent(nn.Module):
         """The env's action for raw observations: the mean action, clipped, rescaled (Sec. 7's tester)."""
         mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).numpy()
         return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)
-
 
 def numpy_policy(actor, obs_norm):
     """Speed code: a numpy copy of obs_norm + a Linear-Tanh stack for the rollout, where both are fixed."""
@@ -291,7 +278,6 @@ def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
     return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
 
-
 def step_envs(envs, env_actions):
     """Step every env; an ended episode resets in the same step, its last obs in `final_obs` {env: obs}."""
     obs, rewards, terminations, truncations, final_obs = [], [], [], [], {}
@@ -303,7 +289,6 @@ def step_envs(envs, env_actions):
             column.append(value)
     return np.stack(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
 
-
 class RewardScaler:
     """CleanRL's reward scaling: by the running std of the discounted return, clipped (detail 10)."""
 
@@ -313,13 +298,12 @@ class RewardScaler:
 
     def __call__(self, rewards, dones):
         ret, n = self.ret * self.gamma + rewards, len(rewards)
-        batch_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
-        batch_var = float(((ret - batch_mean) ** 2).sum()) / n
-        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, batch_mean, batch_var, n)
+        ret_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
+        ret_var = float(((ret - ret_mean) ** 2).sum()) / n
+        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, ret_mean, ret_var, n)
         ret[dones] = 0.0
         self.ret = ret
         return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
-
 
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
@@ -330,7 +314,6 @@ def to_env_action(policy_action, low, high):
 def std_params(args):
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
     return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
-
 
 def spaces_of(env_id):
     """(obs_dim, act_dim, low, high) of a Box-action env, or a UsageError."""
@@ -348,14 +331,12 @@ def spaces_of(env_id):
         return obs.shape[0], act.shape[0], None, None  # the policy's own range: no rescaling
     return obs.shape[0], act.shape[0], low, high
 
-
 # Every float flag must be finite; these flags must also lie in their interval
-INTERVALS = {"learning_rate": "(0, inf)", "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "clip_coef": "(0, inf)",
-             "ent_coef": "[0, inf)", "vf_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "target_kl": "(0, inf)",
-             "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)", "penalty_coef": "[0, inf)",
-             "eval_episodes": "[0, inf)", **dict.fromkeys(["total_timesteps", "num_envs", "num_steps",
-             "num_minibatches", "update_epochs", "ms_dataset_size", "torch_threads", "video_episodes"], "(0, inf)")}
-
+POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size",
+            "torch_threads", "video_episodes", "learning_rate", "clip_coef", "max_grad_norm", "target_kl"]
+INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
+             **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
+             **dict.fromkeys(POSITIVE, "(0, inf)")}
 
 def check_args(args):
     flag = lambda name: "--" + name.replace("_", "-")
@@ -378,7 +359,6 @@ def check_args(args):
     if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
 
-
 def fixed_threshold(args):
     """Sec. 5.1: threshold_MS for the fixed mode, first match wins; None in dynamic mode."""
     if args.ms_threshold is not None or args.ms_threshold_mode == "dynamic":
@@ -389,7 +369,6 @@ def fixed_threshold(args):
                          "--ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
     return threshold_ms(best, args.ms_threshold_factor)
 
-
 def code_version():
     """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
     git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
@@ -399,23 +378,19 @@ def code_version():
         commit = None
     return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
 
-
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
     write(f"{path}.tmp")
     os.replace(f"{path}.tmp", path)
 
-
 def save_json(obj, path):
     atomic_save(lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2)), path)
-
 
 def save_agent(path, agent, ms, args):
     bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}
     ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": agent.obs_dim,
             "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {})}
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
-
 
 def load_agent(path):
     """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
@@ -444,7 +419,8 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
         while not done:
             if video_dir and k < video_episodes:  # the frame of the state acted on
                 frames.append(env.render())
-            obs, reward, terminated, truncated, _ = env.step(agent.act(perturb_state(obs[None], rng, noise))[0])
+            action = agent.act(perturb_state(obs[None], rng, noise))[0]
+            obs, reward, terminated, truncated, _ = env.step(action)
             returns[-1] += float(reward)
             lengths[-1] += 1
             done = terminated or truncated
@@ -456,7 +432,6 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
             print(f"  {path}: return {returns[-1]:.2f}, {len(frames)} steps")
     env.close()
     return returns, lengths
-
 
 def run_evaluation(agent, args, env_id, run_dir):
     """Table 3: the noisy test's statistics into eval.json, every episode into eval.csv."""
@@ -474,13 +449,12 @@ def run_evaluation(agent, args, env_id, run_dir):
              "median": np.median(r), "max": r.max(), "min": r.min(), "eval_seed": args.eval_seed,
              "wall_s": round(time.time() - start, 2), **code_version()}
     with open(os.path.join(run_dir, "eval.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([("episode", "return", "length"), *zip(range(len(r)), map(repr, returns), lengths)])
+        rows = zip(range(len(r)), map(repr, returns), lengths)
+        csv.writer(f).writerows([("episode", "return", "length"), *rows])
     save_json(stats, os.path.join(run_dir, "eval.json"))
-    print(f"noisy test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {stats['wall_s']} s")
-    for key in ("mean", "std", "median", "max", "min"):
-        print(f"  {key:<7}{stats[key]:>12.2f}")
+    print(f"noisy test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {stats['wall_s']} s\n"
+          + "\n".join(f"  {key:<7}{stats[key]:>12.2f}" for key in ("mean", "std", "median", "max", "min")))
     return stats
-
 
 def evaluate_checkpoint(args):
     """--eval-only: test a saved agent, on its own env unless --env-id is given."""
@@ -492,7 +466,8 @@ def evaluate_checkpoint(args):
     if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
         raise UsageError(f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
                          f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on")
-    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else os.path.dirname(args.checkpoint)
+    beside_checkpoint = os.path.dirname(args.checkpoint)
+    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else beside_checkpoint
     os.makedirs(run_dir or ".", exist_ok=True)
     torch.set_num_threads(args.torch_threads)
     return run_evaluation(agent, args, env_id, run_dir or ".")
@@ -509,7 +484,6 @@ class RunState:
     global_step: int = 0
     returns: list = field(default_factory=list)  # of every episode that ended, in order
 
-
 @dataclass
 class Rollout:
     """One rollout, Alg. 1's replay buffer, as [T, N] arrays."""
@@ -521,7 +495,6 @@ class Rollout:
     use_agent: np.ndarray  # Eq. 4.2's draw: True where the agent acted, False where MS did
     truncated_final: dict = field(default_factory=dict)  # {(t, i): final obs} where a time limit cut
     last_obs: Optional[np.ndarray] = None  # the state after the last step
-
 
 def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
     """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (ms None: inactive)."""
@@ -569,13 +542,12 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     r.last_obs = run.next_obs
     return r
 
-
 @torch.no_grad()
 def prepare_batch(agent, ms, rollout, std, args):
     """The rollout as flat tensors with values, GAE and the behaviour policy, in one batched pass."""
     T, N = rollout.rewards.shape
     tensor = lambda x, *shape: torch.as_tensor(x.reshape(*shape), dtype=torch.float32)
-    value_of = lambda raw: agent.critic(agent.obs_norm(tensor(raw, -1, agent.obs_dim))).view(-1).numpy().astype(float)
+    value_of = lambda raw: agent.critic(agent.obs_norm(tensor(raw, -1, agent.obs_dim))).double().numpy()[:, 0]
     b = {"obs": tensor(rollout.obs, T * N, -1), "actions": tensor(rollout.actions, T * N, -1),
          "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N))}
     b["nobs"] = agent.obs_norm(b["obs"])  # the normaliser stays frozen through the update
@@ -600,7 +572,6 @@ def prepare_batch(agent, ms, rollout, std, args):
                                             ~b["ms_drawn"], args.behavior_logprob)
         b["behavior_mean"] = torch.where(b["ms_drawn"][:, None], ms_mean, agent_mean)
     return b
-
 
 def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
     """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics."""
@@ -627,7 +598,8 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
             # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
             pg_loss, log_ratio = clipped_policy_loss(new_logprob, b["behavior_lp"][idx], mb_advantages,
                                                      args.clip_coef)
-            v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss)
+            v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,
+                                args.clip_vloss)
             # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
             loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
             if args.penalty_coef:
@@ -649,13 +621,13 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
     with torch.no_grad():  # Eq. 4.5: penalty, the behaviour actions against the updated actor's means
         l_e, mean_gap = penalty(agent.actor_mean(b["nobs"]), b["actions"], b["behavior_mean"])
     n_ms, (n_clipped_agent, n_clipped_ms) = int(b["ms_drawn"].sum()), clipped.tolist()
-    return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy, "approx_kl": kl.item(),
-            "ms_loss": "" if ms_loss is None else ms_loss.item(), "ms_trained": train_ms, "penalty": l_e.item(),
-            "penalty_mean_gap": mean_gap.item(), "ms_drawn": n_ms, "ms_sample_fraction": n_ms / batch_size,
+    return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
+            "approx_kl": kl.item(), "ms_loss": "" if ms_loss is None else ms_loss.item(),
+            "ms_trained": train_ms, "penalty": l_e.item(), "penalty_mean_gap": mean_gap.item(),
+            "ms_drawn": n_ms, "ms_sample_fraction": n_ms / batch_size,
             "clipped_agent": n_clipped_agent, "clipped_ms": n_clipped_ms,
             "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
             "agent_clip_fraction": n_clipped_agent / max(1, (epoch + 1) * (batch_size - n_ms))}
-
 
 # progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
 TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learning_rate",
@@ -665,21 +637,36 @@ TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learn
         "ms_threshold": "ms/threshold", "ms_dataset_pairs": "ms/dataset_pairs", "ms_loss": "ms/loss",
         "ms_sample_fraction": "ms/sample_fraction", "ms_clip_share": "ms/clip_share"}
 
-
-def train(args):
-    obs_dim, act_dim, low, high = spaces_of(args.env_id)
-    batch_size, ms_trained, ms_active_from, best_avg_return = args.num_steps * args.num_envs, False, None, -math.inf
-    num_iterations = args.total_timesteps // batch_size
+def open_run(args):
+    """The run folder, its TensorBoard writer and its progress.csv."""
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
-    threshold = fixed_threshold(args) if args.ms else None
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir")
     from torch.utils.tensorboard import SummaryWriter
     writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    hyperparameters = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + hyperparameters)
+    progress_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
+    progress_csv = csv.DictWriter(progress_file, fieldnames=["global_step", "episodic_return", *TAGS])
+    progress_csv.writeheader()
+    return run_name, run_dir, writer, progress_file, progress_csv
+
+def log_iteration(writer, progress_file, progress_csv, row):
+    progress_csv.writerow(row)
+    progress_file.flush()
+    for key, tag in TAGS.items():
+        if row[key] not in ("", None):
+            writer.add_scalar(tag, row[key], row["global_step"])
+
+def train(args):
+    obs_dim, act_dim, low, high = spaces_of(args.env_id)
+    batch_size = args.num_steps * args.num_envs
+    num_iterations = args.total_timesteps // batch_size
+    threshold = fixed_threshold(args) if args.ms else None
+    run_name, run_dir, writer, progress_file, progress_csv = open_run(args)
     # Seeding: the agent draws from the global generators, everything MS adds from ms_rng (detail 6)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -697,11 +684,9 @@ def train(args):
     ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
-    table4 = np.zeros(4)  # after activation: MS-drawn actions, actions, clipped samples, MS-drawn clipped ones
-    seconds, start_time, interrupted = {"rollout": 0.0, "update": 0.0}, time.time(), False
-    progress_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
-    progress_csv = csv.DictWriter(progress_file, fieldnames=["global_step", "episodic_return", *TAGS])
-    progress_csv.writeheader()
+    ms_trained, ms_active_from, best_avg_return, interrupted = False, None, -math.inf, False
+    table4 = np.zeros(4)  # after activation: MS-drawn actions, actions, clipped samples, MS's clipped ones
+    seconds, start_time = {"rollout": 0.0, "update": 0.0}, time.time()
     from tqdm import tqdm
     bar = tqdm(total=num_iterations * batch_size, disable=not args.progress, unit="step", dynamic_ncols=True)
     sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM acts as Ctrl-C does
@@ -736,11 +721,7 @@ def train(args):
                    "std": std, "sps": sps, "learning_rate": lr, "ms_active": int(ms_active),
                    "ms_threshold": run.threshold, "ms_dataset_pairs": len(ms_dataset or ()),
                    **{k: stats[k] for k in TAGS if k in stats}}
-            progress_csv.writerow(row)
-            progress_file.flush()
-            for key, tag in TAGS.items():
-                if row[key] not in ("", None):
-                    writer.add_scalar(tag, row[key], run.global_step)
+            log_iteration(writer, progress_file, progress_csv, row)
             avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
             if args.save_best and avg_return > best_avg_return:
                 best_avg_return = avg_return
@@ -777,7 +758,6 @@ def train(args):
     elif args.eval_episodes:
         summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir)
     return summary
-
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)

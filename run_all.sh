@@ -4,12 +4,17 @@
 # Settings are environment variables; a run whose summary.json and eval.json exist is skipped.
 #   QUICK=1 ./run_all.sh          the whole pipeline on a tiny budget (a few minutes)
 #   DRY_RUN=1 ./run_all.sh        print one command per line, run nothing
+# The full 10-seed study:
+#   ENVS="Hopper-v4 HalfCheetah-v4 BipedalWalker-v3 Ant-v4" SEEDS=10 DYNAMIC_SEEDS=5 TOTAL_TIMESTEPS=1000000 \
+#     EVAL_EPISODES=100 JOBS=2 RECORDS=results/runs ./run_all.sh
+# A run that fails is named, with its log, at the end, and the script exits 1; a PPO_MS run whose PPO
+# threshold run did not finish does not start.
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PY:-python}
 if [ "${QUICK:-0}" = 1 ]; then
   : "${ENVS:=Hopper-v4 BipedalWalker-v3}" "${SEEDS:=1}" "${TOTAL_TIMESTEPS:=2048}" "${EVAL_EPISODES:=3}"
-  EXTRA="${EXTRA:-} --num-steps 512 --num-minibatches 8 --update-epochs 2 --eval-envs 3"
+  EXTRA="${EXTRA:-} --num-steps 512 --num-minibatches 8 --update-epochs 2"
 fi
 ENVS=${ENVS:-"BipedalWalker-v3 Ant-v4 Hopper-v4 HalfCheetah-v4"}
 SEEDS=${SEEDS:-3}
@@ -19,60 +24,114 @@ PRESETS=${PRESETS:-standard}
 SWEEP=${SWEEP:-0}                    # 1: the factor sweep of Fig. 3 on SWEEP_ENVS
 SWEEP_ENVS=${SWEEP_ENVS:-Hopper-v4}
 QUESTIONS=${QUESTIONS:-0}            # 1: selected vs mixture, dynamic threshold, weak base, on Hopper-v4
+THRESHOLD_FROM=${THRESHOLD_FROM:-seed}  # PPO_MS threshold from: seed, its own seed's PPO run; all, all seeds
+DYNAMIC_SEEDS=${DYNAMIC_SEEDS:-0}    # K: also PPO_MS with the dynamic threshold, seeds 1..K, on every env
 EVAL_EPISODES=${EVAL_EPISODES:-500}
 OUT=${OUT:-runs}
 RESULTS=${RESULTS:-results}
+RECORDS=${RECORDS:-}                 # a folder: each finished run's small records go to RECORDS/<run>/
 EXTRA=${EXTRA:-}                     # flags added to every run
 WEAK="--num-steps 4000 --num-minibatches 1 --update-epochs 80 --gae-lambda 1.0 --no-norm-obs --no-norm-reward"
+case "$THRESHOLD_FROM" in
+  seed | all) ;;
+  *) echo "error: THRESHOLD_FROM must be seed or all, not '$THRESHOLD_FROM'" >&2; exit 2 ;;
+esac
 
 echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS'" \
-     "SWEEP=$SWEEP QUESTIONS=$QUESTIONS EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS EXTRA='$EXTRA'" >&2
+     "SWEEP=$SWEEP QUESTIONS=$QUESTIONS THRESHOLD_FROM=$THRESHOLD_FROM DYNAMIC_SEEDS=$DYNAMIC_SEEDS" \
+     "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' EXTRA='$EXTRA'" >&2
 
-# one job: <env> <preset> <seed> <method name> [flags...]; skipped when already done
+# The files of a finished run: training's, and the noisy test's unless EVAL_EPISODES=0
+if [ "$EVAL_EPISODES" = 0 ]; then FILES=(summary.json progress.csv); else
+  FILES=(summary.json progress.csv eval.json eval.csv); fi
+finished() { [ -f "$OUT/$1/summary.json" ] && { [ "$EVAL_EPISODES" = 0 ] || [ -f "$OUT/$1/eval.json" ]; }; }
+
+# one job: <env> <preset> <seed> <method name> <base method or -> [flags...]; skipped when already done.
+# With a base method, --ppo-best-return is read first (Eq. 5.1): from the base's run of the same seed, or
+# with THRESHOLD_FROM=all from all SEEDS base runs; if a base run did not finish, the run does not start.
 job() {
-  local env=$1 preset=$2 seed=$3 method=$4; shift 4
-  local name="${env}__${method}__${preset}__s${seed}"
-  echo "test -f $OUT/$name/summary.json -a -f $OUT/$name/eval.json || $PY ppo_ms.py --env-id $env --seed $seed" \
-       "--total-timesteps $TOTAL_TIMESTEPS --std-preset $preset --exp-name $method --run-name $name --output-dir $OUT" \
-       "--eval-episodes $EVAL_EPISODES --no-progress $EXTRA $* > $OUT/$name.log 2>&1"
+  local env=$1 preset=$2 seed=$3 method=$4 base=$5; shift 5
+  local name="${env}__${method}__${preset}__s${seed}" threshold="" run line
+  run="$PY ppo_ms.py --env-id $env --seed $seed --total-timesteps $TOTAL_TIMESTEPS --std-preset $preset"
+  run+=" --exp-name $method --run-name $name --output-dir $OUT --eval-episodes $EVAL_EPISODES --no-progress"
+  run+=" $EXTRA $*"
+  if [ "$base" != - ]; then
+    threshold="t=\$($PY report.py best-return --runs $OUT --env-id $env --preset $preset --exp-name $base"
+    if [ "$THRESHOLD_FROM" = seed ]; then threshold+=" --seed $seed"
+    else threshold+=" --expect-seeds $SEEDS"; fi
+    threshold+=" 2> $OUT/$name.log) && "
+    run+=' --ppo-best-return $t'
+  fi
+  line="test -f $OUT/$name/summary.json"
+  if [ "$EVAL_EPISODES" != 0 ]; then line+=" -a -f $OUT/$name/eval.json"; fi
+  line="{ $line || { $threshold$run > $OUT/$name.log 2>&1; }; }"
+  if [ -n "$RECORDS" ]; then
+    local files; files=$(IFS=,; echo "${FILES[*]}")
+    line+=" && mkdir -p $RECORDS/$name && cp $OUT/$name/{$files} $RECORDS/$name/"
+  fi
+  echo "$line"
 }
-# Eq. 5.1: PPO's best return over that group's runs (resolved when the line runs)
-best() { echo "\$($PY report.py best-return --runs $OUT --env-id $1 --preset $2 --exp-name $3)"; }
 
 ppo_phase() {
   for preset in $PRESETS; do for env in $ENVS; do for seed in $(seq 1 "$SEEDS"); do
-    job "$env" "$preset" "$seed" ppo --no-ms
-    if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then job "$env" "$preset" "$seed" ppo_weak --no-ms $WEAK; fi
+    job "$env" "$preset" "$seed" ppo - --no-ms
+    if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then job "$env" "$preset" "$seed" ppo_weak - --no-ms $WEAK; fi
   done; done; done
 }
 ms_phase() {
   for preset in $PRESETS; do for env in $ENVS; do for seed in $(seq 1 "$SEEDS"); do
-    job "$env" "$preset" "$seed" ppo_ms --ppo-best-return "$(best "$env" "$preset" ppo)"
+    job "$env" "$preset" "$seed" ppo_ms ppo
     if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then
-      job "$env" "$preset" "$seed" ppo_ms_selected --behavior-logprob selected --ppo-best-return "$(best "$env" "$preset" ppo)"
-      job "$env" "$preset" "$seed" ppo_ms_dynamic --ms-threshold-mode dynamic
-      job "$env" "$preset" "$seed" ppo_ms_weak $WEAK --ppo-best-return "$(best "$env" "$preset" ppo_weak)"
+      job "$env" "$preset" "$seed" ppo_ms_selected ppo --behavior-logprob selected
+      job "$env" "$preset" "$seed" ppo_ms_dynamic - --ms-threshold-mode dynamic
+      job "$env" "$preset" "$seed" ppo_ms_weak ppo_weak $WEAK
     fi
     if [ "$SWEEP" = 1 ] && [[ " $SWEEP_ENVS " == *" $env "* ]]; then
       for f in 0.00 0.05 0.10 0.15 0.20 0.25 0.30 0.35 0.40 0.45 0.50 0.55 0.60 0.65 0.70 0.75 0.80 0.85 0.90 0.95; do
-        job "$env" "$preset" "$seed" "ppo_ms_f$f" --ms-threshold-factor "$f" --ppo-best-return "$(best "$env" "$preset" ppo)"
+        job "$env" "$preset" "$seed" "ppo_ms_f$f" ppo --ms-threshold-factor "$f"
       done
     fi
   done; done; done
+  for preset in $PRESETS; do for env in $ENVS; do for seed in $(seq 1 "$DYNAMIC_SEEDS"); do
+    # Hopper's question runs already hold the dynamic threshold's seeds 1..SEEDS
+    if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ] && [ "$seed" -le "$SEEDS" ]; then continue; fi
+    job "$env" "$preset" "$seed" ppo_ms_dynamic - --ms-threshold-mode dynamic
+  done; done; done
 }
+report=("$PY" report.py --runs "$OUT" --out "$RESULTS" --expect-seeds "$SEEDS")
+if [ "$DYNAMIC_SEEDS" -gt 0 ]; then report+=(--expect-seeds "ppo_ms_dynamic=$DYNAMIC_SEEDS"); fi
 
 if [ "${DRY_RUN:-0}" = 1 ]; then
   echo "# phase 1 (PPO); run it to the end before phase 2, whose thresholds read its results"
   ppo_phase
   echo "# phase 2 (PPO_MS)"
   ms_phase
-  echo "$PY report.py --runs $OUT --out $RESULTS"
+  echo "${report[*]}"
   exit 0
 fi
 mkdir -p "$OUT"
-run_phase() { tr '\n' '\0' | xargs -0 -r -n 1 -P "$JOBS" bash -c || echo "run_all.sh: some runs failed, see $OUT/*.log" >&2; }
+failed=()
+# run one phase's lines, JOBS at a time; then every run of the phase that did not finish has failed
+run_phase() {
+  local lines name
+  lines=$(cat)
+  printf '%s\n' "$lines" | tr '\n' '\0' | xargs -0 -r -n 1 -P "$JOBS" bash -c || true
+  for name in $(printf '%s\n' "$lines" | grep -o -e '--run-name [^ ]*' | cut -d ' ' -f 2); do
+    if ! finished "$name"; then
+      failed+=("$name")
+      echo "run_all.sh: run $name failed, log: $OUT/$name.log" >&2
+    fi
+  done
+}
 start=$(date +%s)
-ppo_phase | run_phase
-ms_phase | run_phase
-$PY report.py --runs "$OUT" --out "$RESULTS"
+run_phase < <(ppo_phase)
+run_phase < <(ms_phase)
+report_status=0
+"${report[@]}" || report_status=$?
 echo "run_all.sh: done in $(( $(date +%s) - start )) s; results in $RESULTS/" >&2
+if [ ${#failed[@]} -gt 0 ]; then
+  echo "run_all.sh: ${#failed[@]} runs failed:" >&2
+  for name in "${failed[@]}"; do echo "  $name (log: $OUT/$name.log)" >&2; done
+  exit 1
+fi
+exit "$report_status"

@@ -506,7 +506,7 @@ def test_eq_4_3_denominator_is_the_behaviour_density(mode):
     ms = None if mode == "inactive" else ms
     std = 0.2
     r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(1))
-    b = prepare_batch(agent, ms, r, std, args, "cpu")
+    b = prepare_batch(agent, ms, r, std, args)
     a = r.actions.reshape(-1, agent.act_dim).astype(np.float64)
     obs = torch.from_numpy(r.obs.reshape(-1, agent.obs_dim))
     with torch.no_grad():  # recomputed from the stored rollout, in float64 numpy
@@ -560,7 +560,7 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     mse = lambda: ((ms(agent.obs_norm(ms_states)) - ms_actions) ** 2).mean().item()
     before = mse()
     for _ in range(4):
-        b = prepare_batch(agent, None, r, 0.3, args, "cpu")
+        b = prepare_batch(agent, None, r, 0.3, args)
         stats = update(agent, ms, optimizer, b, data, 0.3, args, ms_rng)
     assert stats["ms_trained"] and stats["ms_loss"] != ""
     assert mse() < 0.4 * before, (before, mse())
@@ -591,7 +591,7 @@ def pendulum_rollout():
 
 def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
     agent, r, args, _ = pendulum_rollout
-    b = prepare_batch(agent, None, r, 0.8, args, "cpu")
+    b = prepare_batch(agent, None, r, 0.8, args)
     value = lambda o: agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
     adv, ret = b["advantages"].numpy().reshape(r.rewards.shape), b["returns"].numpy().reshape(r.rewards.shape)
     T, N = r.rewards.shape
@@ -694,7 +694,7 @@ def test_table_4_counts_clipped_samples_by_drawing_policy():
                                              update_epochs=1)
     std = 0.05
     r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(2))
-    b = prepare_batch(agent, ms, r, std, args, "cpu")
+    b = prepare_batch(agent, ms, r, std, args)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-5, eps=1e-5)
     stats = update(agent, None, optimizer, b, None, std, args, None)
     n_ms = int((~r.use_agent).sum())
@@ -847,4 +847,4 @@ def test_value_loss_is_half_the_clipped_mse():
     new, old, returns = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.9]), torch.tensor([2.0, 1.0, 2.5])
     # unclipped: 0.5 * mean((new - R)^2); clipped: the worse of that and old + clip(new - old, +-0.2)
     assert ppo_ms.value_loss(new, old, returns, 0.2, False).item() == pytest.approx(0.5 * (1 + 1 + 0.25) / 3)
-    assert ppo_ms.value_loss(new, old, returns, 0.2, True).item() == pytest.approx(0.5 * (1.8**2 + 1 + 0.4**2) / 3)
+    assert ppo_ms.value_loss(new, old, returns, 0.2, True).item() == pytest.approx(0.5 * (1.8**2 + 1 + 0.25) / 3)
