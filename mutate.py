@@ -66,8 +66,10 @@ MUTANTS = [
      "added = state + 0 * rng.uniform(-0.1, 0.1, state.shape)"),
     ("Sec. 7: multiplicative noise is one", "multiplied = state * rng.uniform(0.9, 1.1, state.shape)",
      "multiplied = state * rng.uniform(1.0, 1.0, state.shape)"),
-    ("Sec. 7: act() forgets the clip", "return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)",
-     "return to_env_action(mean, self.low, self.high)"),
+    ("act() forgets the env's bounds", "return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)",
+     "return mean.clip(-1.0, 1.0)"),
+    ("the rollout forgets the env's bounds", "env_action = to_env_action(policy_action, agent.low, agent.high)",
+     "env_action = policy_action"),
     ("value loss not halved", "return 0.5 * loss.mean()", "return loss.mean()"),
     ("a flag's range not checked", 'raise UsageError(f"{flag(f.name)} must lie in {interval}, got {value}")', "pass"),
     ("NaN flags pass", "if isinstance(value, float) and not math.isfinite(value):", "if False:"),
@@ -88,8 +90,11 @@ def run_mutant(description, old, new):
             raise SystemExit(f"error: mutant {description!r}: its line is not in ppo_ms.py exactly once")
         with open(path, "w") as f:
             f.write(source.replace(old, new))
-        r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-k", SLOW,
-                            "test_ppo_ms.py"], cwd=tmp, capture_output=True, text=True, timeout=900)
+        try:
+            r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-k", SLOW,
+                                "test_ppo_ms.py"], cwd=tmp, capture_output=True, text=True, timeout=300)
+        except subprocess.TimeoutExpired:  # the suite, which takes a minute, hung on the bug: caught
+            return True
         return r.returncode != 0
 
 

@@ -342,8 +342,9 @@ BAD_INPUT = [
 
 @pytest.mark.parametrize("flags,words", BAD_INPUT)
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
+    small = ["--total-timesteps", "256", "--num-steps", "64", "--num-minibatches", "4"]  # if a check is missed
     with pytest.raises(SystemExit) as exit_info:
-        ppo_ms.main(["--output-dir", str(tmp_path), *flags])
+        ppo_ms.main(["--output-dir", str(tmp_path), *small, *flags])
     assert exit_info.value.code == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last.startswith("error:") and words in last
@@ -553,8 +554,10 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     states = r.obs.reshape(-1, agent.obs_dim)
     targets = np.where(states[:, :1] > np.median(states[:, 0]), 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
     data = MSDataset(10_000, 1)
-    data.record(states[:, None], targets[:, None].astype(np.float32))
+    for state, target in zip(states, targets.astype(np.float32)):  # one env, one long episode
+        data.record(state[None], target[None])
     data.end_episode(0, 1.0, 0.0)
+    assert len(data) == len(states)
     optimizer = torch.optim.Adam(list(agent.parameters()) + list(ms.parameters()), lr=3e-3, eps=1e-5)
     ms_states, ms_actions = data.tensors()
     mse = lambda: ((ms(agent.obs_norm(ms_states)) - ms_actions) ** 2).mean().item()
@@ -848,3 +851,19 @@ def test_value_loss_is_half_the_clipped_mse():
     # unclipped: 0.5 * mean((new - R)^2); clipped: the worse of that and old + clip(new - old, +-0.2)
     assert ppo_ms.value_loss(new, old, returns, 0.2, False).item() == pytest.approx(0.5 * (1 + 1 + 0.25) / 3)
     assert ppo_ms.value_loss(new, old, returns, 0.2, True).item() == pytest.approx(0.5 * (1.8**2 + 1 + 0.25) / 3)
+
+
+def test_actions_are_rescaled_to_the_env_bounds():
+    """InvertedPendulum's actions lie in [-3, 3]: the rollout and act() both rescale the policy's [-1, 1]."""
+    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=1, num_steps=64)
+    assert agent.low.tolist() == [-3.0] and agent.high.tolist() == [3.0]
+    envs = [RecordingEnv(envs[0])]
+    RecordingEnv.steps = []
+    r = collect_rollout(envs, agent, None, None, None, run, 1.0, args, torch.Generator())
+    sent = np.array([a for _, a in RecordingEnv.steps])
+    np.testing.assert_allclose(sent, 3.0 * np.clip(r.actions[:, 0], -1, 1), atol=1e-6)
+    assert np.abs(sent).max() > 1.5
+    obs = r.obs[:, 0]
+    with torch.no_grad():
+        mean = agent.mean_action(torch.from_numpy(obs)).numpy()
+    np.testing.assert_allclose(agent.act(obs), 3.0 * mean, atol=1e-6)
