@@ -442,6 +442,7 @@ def run_evaluation(agent, args, env_id, run_dir):
     except Exception as e:  # no GL backend or no video writer: MuJoCo and imageio raise several types
         if not video_dir:
             raise
+        sys.unraisablehook = lambda failure: None  # the failed renderer's __del__ raises again at exit
         raise UsageError(f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
                          f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})")
     r = np.array(returns)

@@ -834,6 +834,16 @@ def test_capture_video_records_the_scored_episode(tmp_path, capsys):
     assert f"episode-0.mp4: return {float(rows[0]['return']):.2f}" in out
 
 
+def test_capture_video_without_a_gl_backend_is_one_error_line(tmp_path):
+    ppo_ms.train(tiny_args(tmp_path, ms=False))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}  # mujoco loads it; gymnasium renders none
+    r = subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), "--eval-only", "--checkpoint",
+                        str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "1", "--capture-video"],
+                       capture_output=True, text=True, timeout=120, env=env, cwd=HERE)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
+
+
 def test_readme_act_example_runs_as_written(tmp_path):
     ppo_ms.train(tiny_args(tmp_path, ms=False))
     with open(os.path.join(HERE, "README.md")) as f:
