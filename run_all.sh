@@ -110,6 +110,12 @@ if [ "${DRY_RUN:-0}" = 1 ]; then
   exit 0
 fi
 mkdir -p "$OUT"
+# On a new machine the committed records stand for their runs: copied to OUT, they count as finished
+if [ -n "$RECORDS" ] && [ -d "$RECORDS" ]; then
+  for record in "$RECORDS"/*/; do
+    [ -d "$record" ] && [ ! -e "$OUT/$(basename "$record")" ] && cp -r "$record" "$OUT/"
+  done
+fi
 failed=()
 # run one phase's lines, JOBS at a time; then every run of the phase that did not finish has failed
 run_phase() {

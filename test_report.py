@@ -407,3 +407,23 @@ def test_filmstrip_of_a_video(tmp_path):
     assert strip.shape == (24, 3 * 32 + 2 * 4, 3)  # 3 tiles of 32 x 24 with 4-pixel gaps
     levels = [strip[:, k * 36:k * 36 + 32].mean() for k in range(3)]
     assert levels == pytest.approx([0, 50, 100], abs=4)  # the first, middle and last frames
+
+
+def test_run_all_counts_committed_records_as_finished(tmp_path):
+    """A new machine has results/runs but no runs/: the recorded PPO run is not run again, and its
+    partner takes its threshold from the record."""
+    records = tmp_path / "records"
+    name = "Hopper-v4__ppo__standard__s1"
+    (records / name).mkdir(parents=True)
+    summary = dict(env_id="Hopper-v4", exp_name="ppo", seed=1, std_preset="standard", global_step=100,
+                   final_avg_return=5.0, best_return=777.0, ms_active_from_step=None, ms_sample_fraction=0.0,
+                   ms_clip_share=0.0, interrupted=False, recorded=True)
+    (records / name / "summary.json").write_text(json.dumps(summary))
+    (records / name / "eval.json").write_text(json.dumps(dict(noise="mixed", episodes=1, mean=1.0)))
+    (records / name / "progress.csv").write_text("global_step,episodic_return\n100,1.0\n")
+    (records / name / "eval.csv").write_text("episode,return,length\n0,1.0,5\n")
+    r = run_all(tmp_path, PY=fake_python(tmp_path), ENVS="Hopper-v4", SEEDS="1", RECORDS=str(records))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "runs" / name / "summary.json").read_text())["recorded"]  # not run again
+    partner = json.loads((tmp_path / "runs" / "Hopper-v4__ppo_ms__standard__s1" / "summary.json").read_text())
+    assert partner["ppo_best_return"] == 777.0
