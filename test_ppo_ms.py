@@ -278,7 +278,7 @@ def test_same_seed_same_run(tmp_path):
     for part in ("agent", "ms"):
         assert ca[part].keys() == cb[part].keys()
         assert all(torch.equal(ca[part][k], cb[part][k]) for k in ca[part])
-    c = ppo_ms.train(tiny_args(tmp_path / "c", ms_threshold=-1e9, seed=2))
+    ppo_ms.train(tiny_args(tmp_path / "c", ms_threshold=-1e9, seed=2))
     assert not torch.equal(ca["agent"]["actor_mean.0.weight"], load_ckpt(tmp_path / "c" / "run")["agent"]["actor_mean.0.weight"])
 
 
