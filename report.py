@@ -16,6 +16,7 @@ import csv
 import functools
 import json
 import os
+import subprocess
 import sys
 
 import numpy as np
@@ -36,6 +37,9 @@ NAMES = {"ppo": "PPO", "ppo_ms": "PPO_MS", "ppo_ms_selected": "PPO_MS selected",
          "ppo_ms_dynamic": "PPO_MS dynamic", "ppo_weak": "PPO weak base", "ppo_ms_weak": "PPO_MS weak base"}
 PAPER_METHODS = ("ppo", "ppo_ms")  # the paper's figures; the study's questions get a figure of their own
 README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
+# progress.csv's training columns: a PPO_MS run shares them with the PPO run of its seed until MS activates
+SHARED_COLUMNS = ("global_step", "episodic_return", "std", "learning_rate", "policy_loss", "value_loss",
+                  "entropy", "approx_kl", "agent_clip_fraction")
 
 
 class ReportError(Exception):
@@ -129,12 +133,27 @@ def code_versions(runs):
     return dict(sorted(out.items()))
 
 
+def newest_commit(commits):
+    """The newest of these git commits in this checkout's history (None without git or history)."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        history = subprocess.run(["git", "-C", here, "rev-list", "HEAD"], capture_output=True, text=True).stdout
+    except OSError:
+        return None
+    return next((c for c in history.split() if c in commits), None)
+
+
 def version_lines(runs):
+    """One line per sha256 of ppo_ms.py; the sha256 is the identity, a git commit only where the run began."""
     lines = []
     for sha, rs in code_versions(runs).items():
         commits = sorted({str(r["git_commit"]) for r in rs if r.get("git_commit")})
-        git = f", git {', '.join(commits)}" if commits else ""
-        lines.append(f"Code: ppo_ms.py sha256 {sha}{git} ({len(rs)} runs).")
+        git = f", git {commits[0]}" if len(commits) == 1 else ""
+        if len(commits) > 1:
+            newest = newest_commit(commits)
+            git = (f"; HEAD was one of {len(commits)} git commits when they began, "
+                   + (f"the newest {newest}" if newest else ", ".join(commits)))
+        lines.append(f"Code: ppo_ms.py sha256 {sha} ({len(rs)} runs{git}).")
     return lines or ["Code: no finished runs."]
 
 
@@ -343,6 +362,33 @@ def shares_table(groups, seeds):
     return lines
 
 
+def first_difference(run, base):
+    """The first global_step at which run's progress.csv differs from base's in SHARED_COLUMNS, or None."""
+    for row, base_row in zip(run["progress"], base["progress"]):
+        if any(row.get(c) != base_row.get(c) for c in SHARED_COLUMNS):
+            return int(row["global_step"])
+    shorter, longer = sorted((run["progress"], base["progress"]), key=len)
+    return None if len(shorter) == len(longer) else int(longer[len(shorter)]["global_step"])  # one stopped
+
+
+def pairing_table(groups):
+    """Each PPO_MS run against the PPO run of its seed: the same numbers up to the step MS activated at?"""
+    lines = ["| env | method | pairs identical until MS activated | per seed: first differing step "
+             "(MS active from) |", "|-|-|-|-|"]
+    for key, g in groups.items():
+        base = {r["seed"]: r for r in groups.get(base_of(key), [])}
+        pairs = [(r, base[r["seed"]]) for r in g if r["seed"] in base and r["progress"]]
+        if not pairs or not all(b["progress"] for _, b in pairs):
+            continue
+        cells, same = [], 0
+        for r, b in pairs:
+            diff, active = first_difference(r, b), r["ms_active_from_step"]
+            same += diff is None if active is None else diff is None or diff > active
+            cells.append(f"s{r['seed']}: {diff or 'none'} ({'never' if active is None else active})")
+        lines.append(f"| {key[0]} | {label(*key[1:])} | {same} of {len(pairs)} | {', '.join(cells)} |")
+    return lines if len(lines) > 2 else []
+
+
 def questions_table(groups, envs, seeds):
     lines = ["mixture vs selected (Eq. 4.3's reading), fixed vs dynamic threshold, default vs weak PPO base. "
              "*: over the seeds where MS activated.", "",
@@ -517,7 +563,8 @@ def sections(runs, unfinished, expect=()):
              f"Groups of {MIN_SEEDS}+ seeds: IQM and 95% stratified-bootstrap CI over seeds (rliable, "
              f"{BOOTSTRAP_REPS} resamples, seed {BOOTSTRAP_SEED}); smaller groups: the mean and each seed's "
              "value. Seeds: runs with the score, of those expected. PPO_MS runs equal PPO's of the same seed "
-             "bit for bit until MS activates, so 'minus PPO' pairs them by seed."]
+             "bit for bit until MS activates (results.md's pairing check tests it), so 'minus PPO' pairs "
+             "them by seed."]
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
     out = [("", intro, True), ("Unfinished runs", unfinished_table(runs, unfinished), True),
            ("Table 2: final average training return", score_table(groups, "final_avg_return", seeds), True),
@@ -528,6 +575,8 @@ def sections(runs, unfinished, expect=()):
            ("IQM over envs of normalised scores", aggregate_table(groups), True),
            ("Table 4: sampling and clipping shares (after MS activated; mean over the seeds where it did)",
             shares_table(groups, seeds), False),
+           ("Pairing check: PPO_MS's progress.csv against PPO's of the same seed",
+            pairing_table(groups), False),
            ("The study's questions", questions_table(groups, question_envs, seeds) if question_envs else [],
             False)]
     return [part for part in out if part[1]]

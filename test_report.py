@@ -223,7 +223,7 @@ def test_report_tables_match_direct_computation(tmp_path):
     assert float(ms3[7]) == 2420.57 and "Noise: mixed; episodes per agent: 3." in lines
     table4 = next(l for l in lines if l.startswith("| Hopper-v4 | PPO_MS (4 of 4 seeds active) | 4 of 4 |"))
     assert "12.50%" in table4 and "87.50%" in table4 and "25.00%" in table4  # mean of 0.05..0.20; 0.1..0.4
-    assert "1000, 2000, 3000, 4000" in table4 and "Code: ppo_ms.py sha256 c0de, git abc1234 (8 runs)." in text
+    assert "1000, 2000, 3000, 4000" in table4 and "Code: ppo_ms.py sha256 c0de (8 runs, git abc1234)." in text
     for name in ("curves.png", "violins.png", "penalty.png", "profile.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     runs, _ = report.load_runs(str(tmp_path / "runs"))
@@ -427,3 +427,37 @@ def test_run_all_counts_committed_records_as_finished(tmp_path):
     assert json.loads((tmp_path / "runs" / name / "summary.json").read_text())["recorded"]  # not run again
     partner = json.loads((tmp_path / "runs" / "Hopper-v4__ppo_ms__standard__s1" / "summary.json").read_text())
     assert partner["ppo_best_return"] == 777.0
+
+
+def test_pairing_check_flags_a_pair_that_parts_before_ms_activates(tmp_path):
+    # progress rows at steps 1000, 2000, 3000; PPO and PPO_MS differ from step 2000 on (returns 5 vs 6)
+    root = tmp_path / "runs"
+    for seed in (1, 2, 3):  # MS active from 1000 * seed: only seed 1 parts after it activated
+        write_fake_run(root, "Hopper-v4", "ppo", seed, 5.0, [1.0, 5.0, 2.0], [5.0])
+        write_fake_run(root, "Hopper-v4", "ppo_ms", seed, 6.0, [1.0, 6.0, 2.0], [6.0])
+    write_fake_run(root, "Hopper-v4", "ppo", 4, 5.0, [1.0, 5.0, 2.0], [5.0])  # never active, identical
+    write_fake_run(root, "Hopper-v4", "ppo_ms", 4, 5.0, [1.0, 5.0, 2.0], [5.0], ms_active_from_step=None)
+    write_fake_run(root, "Hopper-v4", "ppo", 5, 5.0, [1.0, 5.0, 2.0], [5.0])  # never active, differs
+    write_fake_run(root, "Hopper-v4", "ppo_ms", 5, 5.0, [1.0, 5.0, 2.5], [5.0], ms_active_from_step=None)
+    lines = report_of(root, tmp_path / "out")
+    cells = row(lines, "Hopper-v4", "PPO_MS", "## Pairing check: PPO_MS's progress.csv against PPO's of the "
+                                              "same seed")
+    assert cells[3] == "2 of 5"
+    assert cells[4] == "s1: 2000 (1000), s2: 2000 (2000), s3: 2000 (3000), s4: none (never), s5: 3000 (never)"
+    runs, _ = report.load_runs(str(root))
+    ms4 = next(r for r in runs if r["exp_name"] == "ppo_ms" and r["seed"] == 4)
+    assert report.first_difference(ms4, {"progress": ms4["progress"][:2]}) == 3000  # a shorter base run
+
+
+def test_code_line_names_the_newest_of_several_commits(tmp_path):
+    history = subprocess.run(["git", "-C", HERE, "rev-list", "HEAD"], capture_output=True, text=True).stdout
+    if len(history.split()) < 3:
+        pytest.skip("needs this repository's git history")
+    new, _, old = history.split()[:3]
+    runs = [{"code_sha256": "c0de", "git_commit": c} for c in (old, new, old)]
+    assert report.version_lines(runs) == [
+        f"Code: ppo_ms.py sha256 c0de (3 runs; HEAD was one of 2 git commits when they began, the newest {new})."]
+    runs.append({"code_sha256": "c0de", "git_commit": "not-a-commit"})  # a commit this history lacks
+    assert report.version_lines(runs)[0].endswith(f"of 3 git commits when they began, the newest {new}).")
+    unknown = [{"code_sha256": "c0de", "git_commit": c} for c in ("x2", "x1")]  # none known: all listed
+    assert report.version_lines(unknown)[0].endswith("of 2 git commits when they began, x1, x2).")
