@@ -3,6 +3,7 @@
     python report.py --runs runs --out results [--expect-seeds 10] [--readme README.md]
     python report.py best-return --runs runs --env-id Hopper-v4 [--preset standard --exp-name ppo --seed 1]
     python report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
+    python report.py reference-returns --runs results/runs    # ppo_ms.py's REFERENCE_BEST_RETURNS
     python report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
 
 One run (one seed, one agent) is the unit and gives one number per score: its final average training return
@@ -108,6 +109,33 @@ def best_return(runs, env_id, preset, exp_name, seed=None):
     return max(values) if values else None
 
 
+def reference_returns(runs, preset="standard", exp_name="ppo"):
+    """ppo_ms.py's REFERENCE_BEST_RETURNS: per env, the median over seeds of each PPO run's best training
+    episode (the best return a single PPO run typically reaches), and the runs' seeds and budgets."""
+    out = {}
+    for (env, name, p), g in groups_of(runs).items():
+        if (name, p) == (exp_name, preset) and g:
+            out[env] = (round(float(np.median([r["best_return"] for r in g])), 1), [r["seed"] for r in g],
+                        sorted({str(r.get("total_timesteps", "?")) for r in g}))
+    return out
+
+
+def reference_command(argv):
+    """reference-returns: REFERENCE_BEST_RETURNS as a Python line, with its rule and its runs."""
+    parser = argparse.ArgumentParser(prog="report.py reference-returns")
+    parser.add_argument("--runs", default="runs")
+    parser.add_argument("--preset", default="standard")
+    parser.add_argument("--exp-name", default="ppo")
+    a = parser.parse_args(argv[1:])
+    table = reference_returns(load_runs(a.runs)[0], a.preset, a.exp_name)
+    if not table:
+        raise ReportError(f"no finished {a.exp_name} runs ({a.preset}) in {a.runs}")
+    for env, (value, seeds, budgets) in table.items():
+        print(f"# {env}: median over {len(seeds)} {a.exp_name} runs (seeds {min(seeds)}-{max(seeds)}, "
+              f"{'/'.join(budgets)} steps) of each run's best training episode: {value}")
+    return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
+
+
 def random_return(env_id, episodes, seed):
     """Mean episode return of uniform random actions: the 0 of the normalised scores."""
     import gymnasium as gym
@@ -137,10 +165,10 @@ def newest_commit(commits):
     """The newest of these git commits in this checkout's history (None without git or history)."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
-        history = subprocess.run(["git", "-C", here, "rev-list", "HEAD"], capture_output=True, text=True).stdout
+        history = subprocess.run(["git", "-C", here, "rev-list", "HEAD"], capture_output=True, text=True)
     except OSError:
         return None
-    return next((c for c in history.split() if c in commits), None)
+    return next((c for c in history.stdout.split() if c in commits), None)
 
 
 def version_lines(runs):
@@ -698,6 +726,8 @@ def main(argv=None):
     try:
         if argv and argv[0] in ("best-return", "random-return"):
             print(point_command(argv))
+        elif argv and argv[0] == "reference-returns":
+            print(reference_command(argv))
         elif argv and argv[0] == "filmstrip":
             filmstrip_command(argv)
         else:

@@ -456,8 +456,26 @@ def test_code_line_names_the_newest_of_several_commits(tmp_path):
     new, _, old = history.split()[:3]
     runs = [{"code_sha256": "c0de", "git_commit": c} for c in (old, new, old)]
     assert report.version_lines(runs) == [
-        f"Code: ppo_ms.py sha256 c0de (3 runs; HEAD was one of 2 git commits when they began, the newest {new})."]
+        f"Code: ppo_ms.py sha256 c0de (3 runs; HEAD was one of 2 git commits when they began, "
+        f"the newest {new})."]
     runs.append({"code_sha256": "c0de", "git_commit": "not-a-commit"})  # a commit this history lacks
     assert report.version_lines(runs)[0].endswith(f"of 3 git commits when they began, the newest {new}).")
     unknown = [{"code_sha256": "c0de", "git_commit": c} for c in ("x2", "x1")]  # none known: all listed
     assert report.version_lines(unknown)[0].endswith("of 2 git commits when they began, x1, x2).")
+
+
+def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
+    root = tmp_path / "runs"
+    fake_group(root, "Hopper-v4", "ppo", [10.0, 30.0, 20.0], total_timesteps=1000)  # bests 10, 30, 20
+    fake_group(root, "HalfCheetah-v4", "ppo", [5.0, 7.0], total_timesteps=1000)  # bests 5, 7
+    fake_group(root, "Hopper-v4", "ppo_ms", [99.0, 99.0, 99.0])  # not PPO: not counted
+    out = run_report("reference-returns", "--runs", str(root))
+    assert out.returncode == 0
+    assert out.stdout.splitlines() == [
+        "# HalfCheetah-v4: median over 2 ppo runs (seeds 1-2, 1000 steps) of each run's best training "
+        "episode: 6.0",
+        "# Hopper-v4: median over 3 ppo runs (seeds 1-3, 1000 steps) of each run's best training "
+        "episode: 20.0",
+        'REFERENCE_BEST_RETURNS = {"HalfCheetah-v4": 6.0, "Hopper-v4": 20.0}']
+    empty = run_report("reference-returns", "--runs", str(root), "--exp-name", "ppo_weak")
+    assert empty.returncode == 2 and empty.stderr.startswith("error: no finished ppo_weak runs")
