@@ -443,10 +443,14 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     progress = tmp_path / "stopped" / "progress.csv"
     deadline = time.time() + 120
-    while time.time() < deadline and (not progress.exists() or len(progress.read_text().splitlines()) < 3):
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:  # a failed test must not leave a 2M-step training behind
+        progress_rows = lambda: len(progress.read_text().splitlines()) if progress.exists() else 0  # noqa: E731
+        while time.time() < deadline and progress_rows() < 3:
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
     assert proc.returncode == 130, err
     summary = json.loads((tmp_path / "stopped" / "summary.json").read_text())
     assert summary["interrupted"] is True and 0 < summary["global_step"] < 2_000_000
