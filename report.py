@@ -332,14 +332,26 @@ def noise_line(runs):
     return [f"Noise: {', '.join(noise) or 'none'}; episodes per agent: {', '.join(episodes) or 'none'}.", ""]
 
 
+def seeds_above(groups, keys, score):
+    """'k of n': of the seeds both the variant and its PPO have, those where the variant scored higher."""
+    above = total = 0
+    for key, base in keys:
+        ppo = {r["seed"]: r[score] for r in scored(groups[base], score)}
+        diffs = [r[score] - ppo[r["seed"]] for r in scored(groups[key], score) if r["seed"] in ppo]
+        above, total = above + sum(d > 0 for d in diffs), total + len(diffs)
+    return f"{above} of {total}"
+
+
 def improvement_table(groups):
-    """P(PPO_MS variant > its PPO) per env and averaged over envs, for both scores (CIs: 5+ seeds each)."""
-    lines = ["| env | comparison | seeds | P, training return [95% CI] | P, noisy test [95% CI] |",
-             "|-|-|-|-|-|"]
+    """P(PPO_MS variant > its PPO) per env and averaged over envs, for both scores (CIs: 5+ seeds each),
+    and the count of seeds where the variant beat the PPO run of the same seed."""
+    lines = ["| env | comparison | seeds | P, training return [95% CI] | P, noisy test [95% CI] | "
+             "seeds above PPO's same seed: training / noisy test |", "|-|-|-|-|-|-|"]
     pairs = [(k, base_of(k)) for k in groups if k[1] in NAMES and base_of(k) in groups]
     for variant in sorted({(k[1], k[2]) for k, _ in pairs}):
         members = [(k, b) for k, b in pairs if (k[1], k[2]) == variant]
-        rows = [(k[0], [(k, b)]) for k, b in members] + ([("all envs", members)] if len(members) > 1 else [])
+        rows = [(k[0], [(k, b)]) for k, b in members]
+        rows += [(f"mean of {len(members)} envs", members)] if len(members) > 1 else []
         for env, keys in rows:
             cells, counts = [], []
             for score in SCORES:
@@ -347,8 +359,9 @@ def improvement_table(groups):
                 counts.append(f"{len(x)} vs {len(y)}")
                 p = improvement(x, y, min(len(x), len(y)) >= MIN_SEEDS) if len(x) and len(y) else None
                 cells.append("n/a" if p is None else fmt(p[0], 2) if p[1] is None else interval(*p, digits=2))
+            above = " / ".join(seeds_above(groups, keys, score) for score in SCORES)
             lines.append(f"| {env} | {label(*variant)} > {label(keys[0][1][1], variant[1])} | "
-                         f"{' / '.join(dict.fromkeys(counts))} | {' | '.join(cells)} |")
+                         f"{' / '.join(dict.fromkeys(counts))} | {' | '.join(cells)} | {above} |")
     return lines
 
 

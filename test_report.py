@@ -268,7 +268,7 @@ def test_probability_of_improvement_of_shifted_samples(tmp_path):
     fake_group(tmp_path / "runs", "Hopper-v4", "ppo", a.tolist())
     fake_group(tmp_path / "runs", "Hopper-v4", "ppo_ms", (a + 10).tolist(), offset=-20.0)  # tested below PPO
     cells = row(report_of(tmp_path / "runs", tmp_path / "out"), "Hopper-v4", "PPO_MS > PPO", IMPROVEMENT)
-    assert cells[3:6] == ["5 vs 5", "1.00 [1.00, 1.00]", "0.00 [0.00, 0.00]"]
+    assert cells[3:7] == ["5 vs 5", "1.00 [1.00, 1.00]", "0.00 [0.00, 0.00]", "5 of 5 / 0 of 5"]
 
 
 def test_small_groups_get_each_seed_not_an_iqm_or_ci(tmp_path):
@@ -296,7 +296,9 @@ def test_aggregate_over_envs_normalises_by_ppo_and_random(tmp_path):
     ppo = next(l for l in lines if l.startswith("| PPO | Ant-v4, Hopper-v4 |"))
     assert "| mean 1.00 (n < 5) |" in ppo
     assert any("(x - random) / (PPO mean - random)" in l for l in lines)
-    assert row(lines, "all envs", "PPO_MS > PPO", IMPROVEMENT)[4] == "0.75"  # (1 + 2 of 4 pairs) / 2
+    both = row(lines, "mean of 2 envs", "PPO_MS > PPO", IMPROVEMENT)
+    # P = (1 + 2 of 4 pairs) / 2; by seed, PPO_MS is above PPO but for Ant's seed 1
+    assert both[4] == "0.75" and both[6] == "3 of 4 / 3 of 4"
 
 
 # ----------------------------------------------------------------------------- report.py: refusing, listing
