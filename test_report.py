@@ -186,7 +186,7 @@ def test_run_all_threshold_from_all_needs_every_ppo_seed(tmp_path):
 def test_run_all_quick_end_to_end(tmp_path):
     from ppo_ms import threshold_ms
     start = time.time()
-    r = run_all(tmp_path, QUICK="1")
+    r = run_all(tmp_path, QUICK="1", JOBS="2")  # the two envs' runs side by side
     assert r.returncode == 0, r.stderr
     assert time.time() - start < 180
     for env_id in ("Hopper-v4", "BipedalWalker-v3"):
@@ -312,7 +312,7 @@ def test_mixed_code_versions_are_refused_unless_allowed(tmp_path):
                          "--allow-mixed-versions")
     assert allowed.returncode == 0, allowed.stderr
     text = (tmp_path / "out" / "results.md").read_text()
-    assert "sha256 aaaa, git abc1234 (1 runs)" in text and "sha256 bbbb" in text
+    assert "sha256 aaaa (1 runs, git abc1234)" in text and "sha256 bbbb" in text
     assert "sha256 aaaa" in allowed.stdout
     write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 3, 6.0, [6.0], [6.0], code_sha256=None)
     runs, _ = report.load_runs(str(tmp_path / "runs"))
