@@ -120,22 +120,6 @@ def reference_returns(runs, preset="standard", exp_name="ppo"):
     return out
 
 
-def reference_command(argv):
-    """reference-returns: REFERENCE_BEST_RETURNS as a Python line, with its rule and its runs."""
-    parser = argparse.ArgumentParser(prog="report.py reference-returns")
-    parser.add_argument("--runs", default="runs")
-    parser.add_argument("--preset", default="standard")
-    parser.add_argument("--exp-name", default="ppo")
-    a = parser.parse_args(argv[1:])
-    table = reference_returns(load_runs(a.runs)[0], a.preset, a.exp_name)
-    if not table:
-        raise ReportError(f"no finished {a.exp_name} runs ({a.preset}) in {a.runs}")
-    for env, (value, seeds, budgets) in table.items():
-        print(f"# {env}: median over {len(seeds)} {a.exp_name} runs (seeds {min(seeds)}-{max(seeds)}, "
-              f"{'/'.join(budgets)} steps) of each run's best training episode: {value}")
-    return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
-
-
 def random_return(env_id, episodes, seed):
     """Mean episode return of uniform random actions: the 0 of the normalised scores."""
     import gymnasium as gym
@@ -176,11 +160,12 @@ def version_lines(runs):
     lines = []
     for sha, rs in code_versions(runs).items():
         commits = sorted({str(r["git_commit"]) for r in rs if r.get("git_commit")})
-        git = f", git {commits[0]}" if len(commits) == 1 else ""
         if len(commits) > 1:
             newest = newest_commit(commits)
             git = (f"; HEAD was one of {len(commits)} git commits when they began, "
                    + (f"the newest {newest}" if newest else ", ".join(commits)))
+        else:
+            git = f", git {commits[0]}" if commits else ""
         lines.append(f"Code: ppo_ms.py sha256 {sha} ({len(rs)} runs{git}).")
     return lines or ["Code: no finished runs."]
 
@@ -310,6 +295,12 @@ def normalisable(groups, name):
         scored(groups.get((env, n, "standard"), []), s) for n in ("ppo", name) for s in SCORES)]
 
 
+def paired_differences(groups, key, score):
+    """The group's score minus its PPO's of the same seed, for each seed both have ([] for PPO itself)."""
+    base = {r["seed"]: r[score] for r in scored(groups.get(base_of(key), []), score)}
+    return [r[score] - base[r["seed"]] for r in scored(groups[key], score) if r["seed"] in base]
+
+
 # ----------------------------------------------------------------------------- tables
 def score_table(groups, score, seeds):
     """Table 2 or 3, one value per run: mean, IQM [95% CI] (5+ seeds), each seed's, PPO_MS minus PPO."""
@@ -317,8 +308,7 @@ def score_table(groups, score, seeds):
              "|-|-|-|-|-|-|-|-|"]
     for key, g in groups.items():
         x = [r[score] for r in scored(g, score)]
-        base = {r["seed"]: r[score] for r in scored(groups.get(base_of(key), []), score)}
-        paired = [f"{r[score] - base[r['seed']]:+.1f}" for r in scored(g, score) if r["seed"] in base]
+        paired = [f"{d:+.1f}" for d in paired_differences(groups, key, score)]
         cells = [seeds(key, score), fmt(np.mean(x) if x else None), iqm_cell(tuple(x)),
                  ", ".join(f"{v:.1f}" for v in x), fmt(paper_value(key, score), 2), ", ".join(paired)]
         lines.append(f"| {key[0]} | {label(*key[1:])} | {' | '.join(cells)} |")
@@ -334,12 +324,8 @@ def noise_line(runs):
 
 def seeds_above(groups, keys, score):
     """'k of n': of the seeds both the variant and its PPO have, those where the variant scored higher."""
-    above = total = 0
-    for key, base in keys:
-        ppo = {r["seed"]: r[score] for r in scored(groups[base], score)}
-        diffs = [r[score] - ppo[r["seed"]] for r in scored(groups[key], score) if r["seed"] in ppo]
-        above, total = above + sum(d > 0 for d in diffs), total + len(diffs)
-    return f"{above} of {total}"
+    diffs = [d for key, _ in keys for d in paired_differences(groups, key, score)]
+    return f"{sum(d > 0 for d in diffs)} of {len(diffs)}"
 
 
 def improvement_table(groups):
@@ -424,7 +410,7 @@ def pairing_table(groups):
         cells, same = [], 0
         for r, b in pairs:
             diff, active = first_difference(r, b), r["ms_active_from_step"]
-            same += diff is None if active is None else diff is None or diff > active
+            same += diff is None or (active is not None and diff > active)
             cells.append(f"s{r['seed']}: {diff or 'none'} ({'never' if active is None else active})")
         lines.append(f"| {key[0]} | {label(*key[1:])} | {same} of {len(pairs)} | {', '.join(cells)} |")
     return lines if len(lines) > 2 else []
@@ -654,14 +640,20 @@ def replace_between_markers(path, block):
     return "".join(lines[:begin[0] + 1] + [line + "\n" for line in block] + lines[end[0]:])
 
 
-def point_command(argv):
-    """best-return and random-return: one number on stdout."""
-    parser = argparse.ArgumentParser(prog=f"report.py {argv[0]}")
-    parser.add_argument("--env-id", required=True)
-    parser.add_argument("--seed", type=int, default=None if argv[0] == "best-return" else 0)
+def group_parser(command):
+    """A sub-command's parser with the flags that pick a group of runs: --runs, --preset, --exp-name."""
+    parser = argparse.ArgumentParser(prog=f"report.py {command}")
     parser.add_argument("--runs", default="runs")
     parser.add_argument("--preset", default="standard")
     parser.add_argument("--exp-name", default="ppo")
+    return parser
+
+
+def point_command(argv):
+    """best-return and random-return: one number on stdout."""
+    parser = group_parser(argv[0])
+    parser.add_argument("--env-id", required=True)
+    parser.add_argument("--seed", type=int, default=None if argv[0] == "best-return" else 0)
     parser.add_argument("--expect-seeds", type=int, help="best-return only: refuse with fewer finished runs")
     parser.add_argument("--episodes", type=int, default=100, help="random-return only")
     a = parser.parse_args(argv[1:])
@@ -677,6 +669,18 @@ def point_command(argv):
         seed = "" if a.seed is None else f" of seed {a.seed}"
         raise ReportError(f"no finished {a.exp_name} run{seed} of {a.env_id} ({a.preset}) in {a.runs}")
     return repr(value)
+
+
+def reference_command(argv):
+    """reference-returns: REFERENCE_BEST_RETURNS as a Python line, with its rule and its runs."""
+    a = group_parser(argv[0]).parse_args(argv[1:])
+    table = reference_returns(load_runs(a.runs)[0], a.preset, a.exp_name)
+    if not table:
+        raise ReportError(f"no finished {a.exp_name} runs ({a.preset}) in {a.runs}")
+    for env, (value, seeds, budgets) in table.items():
+        print(f"# {env}: median over {len(seeds)} {a.exp_name} runs (seeds {min(seeds)}-{max(seeds)}, "
+              f"{'/'.join(budgets)} steps) of each run's best training episode: {value}")
+    return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
 
 
 def filmstrip_command(argv):
