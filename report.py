@@ -671,6 +671,17 @@ def point_command(argv):
     return repr(value)
 
 
+def seed_ranges(seeds):
+    """Seeds as runs of consecutive numbers: [1, 2, 3, 10] -> '1-3, 10'."""
+    runs = []
+    for seed in sorted(seeds):
+        if runs and seed == runs[-1][1] + 1:
+            runs[-1][1] = seed
+        else:
+            runs.append([seed, seed])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
 def reference_command(argv):
     """reference-returns: REFERENCE_BEST_RETURNS as a Python line, with its rule and its runs."""
     a = group_parser(argv[0]).parse_args(argv[1:])
@@ -678,7 +689,7 @@ def reference_command(argv):
     if not table:
         raise ReportError(f"no finished {a.exp_name} runs ({a.preset}) in {a.runs}")
     for env, (value, seeds, budgets) in table.items():
-        print(f"# {env}: median over {len(seeds)} {a.exp_name} runs (seeds {min(seeds)}-{max(seeds)}, "
+        print(f"# {env}: median over {len(seeds)} {a.exp_name} runs (seeds {seed_ranges(seeds)}, "
               f"{'/'.join(budgets)} steps) of each run's best training episode: {value}")
     return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
 

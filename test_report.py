@@ -479,5 +479,10 @@ def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
         "# Hopper-v4: median over 3 ppo runs (seeds 1-3, 1000 steps) of each run's best training "
         "episode: 20.0",
         'REFERENCE_BEST_RETURNS = {"HalfCheetah-v4": 6.0, "Hopper-v4": 20.0}']
+    gappy = tmp_path / "gappy"  # seeds with gaps are listed as they are, not as min-max
+    for seed in (2, 4, 5, 10):
+        write_fake_run(gappy, "Ant-v4", "ppo", seed, 50.0, [1.0, 50.0], [50.0])
+    assert run_report("reference-returns", "--runs", str(gappy)).stdout.startswith(
+        "# Ant-v4: median over 4 ppo runs (seeds 2, 4-5, 10, ")
     empty = run_report("reference-returns", "--runs", str(root), "--exp-name", "ppo_weak")
     assert empty.returncode == 2 and empty.stderr.startswith("error: no finished ppo_weak runs")
