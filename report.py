@@ -295,6 +295,12 @@ def normalisable(groups, name):
         scored(groups.get((env, n, "standard"), []), s) for n in ("ppo", name) for s in SCORES)]
 
 
+def fullest(groups, keys):
+    """The keys whose group has the most seeds: an average over envs leaves out an env still filling up."""
+    counts = {k: len({r["seed"] for r in groups[k]}) for k in keys}
+    return [k for k in keys if counts[k] == max(counts.values(), default=0)]
+
+
 def paired_differences(groups, key, score):
     """The group's score minus its PPO's of the same seed, for each seed both have ([] for PPO itself)."""
     base = {r["seed"]: r[score] for r in scored(groups.get(base_of(key), []), score)}
@@ -337,7 +343,8 @@ def improvement_table(groups):
     for variant in sorted({(k[1], k[2]) for k, _ in pairs}):
         members = [(k, b) for k, b in pairs if (k[1], k[2]) == variant]
         rows = [(k[0], [(k, b)]) for k, b in members]
-        rows += [(f"mean of {len(members)} envs", members)] if len(members) > 1 else []
+        full = [(k, b) for k, b in members if k in fullest(groups, [k for k, _ in members])]
+        rows += [(f"mean of {len(full)} envs", full)] if len(full) > 1 else []
         for env, keys in rows:
             cells, counts = [], []
             for score in SCORES:
@@ -355,11 +362,12 @@ def aggregate_table(groups):
     """IQM over envs of normalised scores, per method, on the envs it shares with PPO."""
     randoms = ", ".join(f"{e} {v:g}" for e, v in RANDOM_RETURN.items())
     lines = ["Normalised score per env: (x - random) / (PPO mean - random), so PPO's mean over seeds is 1 "
-             f"and a uniform random policy 0 ({randoms}); over the seeds every env has.", "",
+             f"and a uniform random policy 0 ({randoms}); over the envs where the method has the most seeds, "
+             "and the seeds all of them have.", "",
              "| method | envs | seeds per env | IQM, training return [95% CI] | IQM, noisy test [95% CI] |",
              "|-|-|-|-|-|"]
     for name in NAMES:
-        envs = normalisable(groups, name)
+        envs = [k[0] for k in fullest(groups, [(e, name, "standard") for e in normalisable(groups, name)])]
         if len(envs) < 2:
             continue
         x = [matrix(groups, [(e, name, "standard") for e in envs], s, normalise=True) for s in SCORES]

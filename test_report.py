@@ -299,6 +299,12 @@ def test_aggregate_over_envs_normalises_by_ppo_and_random(tmp_path):
     both = row(lines, "mean of 2 envs", "PPO_MS > PPO", IMPROVEMENT)
     # P = (1 + 2 of 4 pairs) / 2; by seed, PPO_MS is above PPO but for Ant's seed 1
     assert both[4] == "0.75" and both[6] == "3 of 4 / 3 of 4"
+    fake_group(tmp_path / "runs", "HalfCheetah-v4", "ppo", [0.0, 0.0])  # an env still filling up, PPO_MS
+    fake_group(tmp_path / "runs", "HalfCheetah-v4", "ppo_ms", [99.0])  # at 1 seed: left out of the averages
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    assert row(lines, "PPO_MS", "Ant-v4, Hopper-v4", AGGREGATE)[4] == f"mean {expected:.2f} (n < 5)"
+    assert row(lines, "mean of 2 envs", "PPO_MS > PPO", IMPROVEMENT)[4] == "0.75"
+    assert row(lines, "HalfCheetah-v4", "PPO_MS > PPO", IMPROVEMENT)[6] == "1 of 1 / 1 of 1"
 
 
 # ----------------------------------------------------------------------------- report.py: refusing, listing
