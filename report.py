@@ -343,7 +343,8 @@ def improvement_table(groups):
     for variant in sorted({(k[1], k[2]) for k, _ in pairs}):
         members = [(k, b) for k, b in pairs if (k[1], k[2]) == variant]
         rows = [(k[0], [(k, b)]) for k, b in members]
-        full = [(k, b) for k, b in members if k in fullest(groups, [k for k, _ in members])]
+        full_envs = fullest(groups, [k for k, _ in members])
+        full = [(k, b) for k, b in members if k in full_envs]
         rows += [(f"mean of {len(full)} envs", full)] if len(full) > 1 else []
         for env, keys in rows:
             cells, counts = [], []
@@ -359,7 +360,8 @@ def improvement_table(groups):
 
 
 def aggregate_table(groups):
-    """IQM over envs of normalised scores, per method, on the envs it shares with PPO."""
+    """IQM over envs of normalised scores, per method, on the envs it shares with PPO where it has the most
+    seeds."""
     randoms = ", ".join(f"{e} {v:g}" for e, v in RANDOM_RETURN.items())
     lines = ["Normalised score per env: (x - random) / (PPO mean - random), so PPO's mean over seeds is 1 "
              f"and a uniform random policy 0 ({randoms}); over the envs where the method has the most seeds, "
@@ -367,10 +369,11 @@ def aggregate_table(groups):
              "| method | envs | seeds per env | IQM, training return [95% CI] | IQM, noisy test [95% CI] |",
              "|-|-|-|-|-|"]
     for name in NAMES:
-        envs = [k[0] for k in fullest(groups, [(e, name, "standard") for e in normalisable(groups, name)])]
-        if len(envs) < 2:
+        keys = fullest(groups, [(e, name, "standard") for e in normalisable(groups, name)])
+        if len(keys) < 2:
             continue
-        x = [matrix(groups, [(e, name, "standard") for e in envs], s, normalise=True) for s in SCORES]
+        envs = [k[0] for k in keys]
+        x = [matrix(groups, keys, s, normalise=True) for s in SCORES]
         cells = [interval(*iqm_ci(v), digits=2) if len(v) >= MIN_SEEDS else
                  f"mean {fmt(np.mean(v) if len(v) else None, 2)} (n < {MIN_SEEDS})" for v in x]
         seeds = " / ".join(dict.fromkeys(str(len(v)) for v in x))
