@@ -32,10 +32,10 @@ import torch
 import torch.nn as nn
 import tyro
 
-# Eq. 5.1's PPO_BestReturn per paper env when neither --ms-threshold, --ppo-best-return nor dynamic
-# mode is given: the best episode of this script's --no-ms runs (README, "The threshold table").
-REFERENCE_BEST_RETURNS = {"Hopper-v4": 3164.9, "HalfCheetah-v4": 2541.7, "Ant-v4": 264.6,
-                          "BipedalWalker-v3": 271.4}
+# Eq. 5.1's PPO_BestReturn per paper env without --ms-threshold, --ppo-best-return or dynamic mode: the
+# median of 10 --no-ms runs' best episodes at 1M steps (README, "The threshold table").
+REFERENCE_BEST_RETURNS = {"Ant-v4": 1048.0, "BipedalWalker-v3": 291.9, "HalfCheetah-v4": 4124.7,
+                          "Hopper-v4": 3258.1}
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}
 MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)

@@ -156,13 +156,13 @@ def newest_commit(commits):
 
 
 def version_lines(runs):
-    """One line per sha256 of ppo_ms.py; the sha256 is the identity, a git commit only where the run began."""
+    """One line per sha256 of ppo_ms.py (the identity), and the git commits HEAD was on as the runs ended."""
     lines = []
     for sha, rs in code_versions(runs).items():
         commits = sorted({str(r["git_commit"]) for r in rs if r.get("git_commit")})
         if len(commits) > 1:
             newest = newest_commit(commits)
-            git = (f"; HEAD was one of {len(commits)} git commits when they began, "
+            git = (f"; HEAD was one of {len(commits)} git commits when they finished, "
                    + (f"the newest {newest}" if newest else ", ".join(commits)))
         else:
             git = f", git {commits[0]}" if commits else ""

@@ -464,12 +464,12 @@ def test_code_line_names_the_newest_of_several_commits(tmp_path):
     new, _, old = history.split()[:3]
     runs = [{"code_sha256": "c0de", "git_commit": c} for c in (old, new, old)]
     assert report.version_lines(runs) == [
-        f"Code: ppo_ms.py sha256 c0de (3 runs; HEAD was one of 2 git commits when they began, "
+        f"Code: ppo_ms.py sha256 c0de (3 runs; HEAD was one of 2 git commits when they finished, "
         f"the newest {new})."]
     runs.append({"code_sha256": "c0de", "git_commit": "not-a-commit"})  # a commit this history lacks
-    assert report.version_lines(runs)[0].endswith(f"of 3 git commits when they began, the newest {new}).")
+    assert report.version_lines(runs)[0].endswith(f"of 3 git commits when they finished, the newest {new}).")
     unknown = [{"code_sha256": "c0de", "git_commit": c} for c in ("x2", "x1")]  # none known: all listed
-    assert report.version_lines(unknown)[0].endswith("of 2 git commits when they began, x1, x2).")
+    assert report.version_lines(unknown)[0].endswith("of 2 git commits when they finished, x1, x2).")
 
 
 def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
@@ -492,3 +492,13 @@ def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
         "# Ant-v4: median over 4 ppo runs (seeds 2, 4-5, 10, ")
     empty = run_report("reference-returns", "--runs", str(root), "--exp-name", "ppo_weak")
     assert empty.returncode == 2 and empty.stderr.startswith("error: no finished ppo_weak runs")
+
+
+def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_study():
+    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on results/runs: the verdict
+    study's PPO runs, 10 seeds of each paper env at 1M steps. Code and records cannot drift apart."""
+    import ppo_ms
+    table = report.reference_returns(report.load_runs(os.path.join(HERE, "results", "runs"))[0])
+    assert {env: value for env, (value, _, _) in table.items()} == ppo_ms.REFERENCE_BEST_RETURNS
+    assert [(sorted(seeds), budgets) for _, seeds, budgets in table.values()] == [
+        (list(range(1, 11)), ["1000000"])] * 4
