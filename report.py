@@ -360,8 +360,7 @@ def improvement_table(groups):
 
 
 def aggregate_table(groups):
-    """IQM over envs of normalised scores, per method, on the envs it shares with PPO where it has the most
-    seeds."""
+    """IQM over envs of normalised scores, per method: on the envs it shares with PPO, the fullest ones."""
     randoms = ", ".join(f"{e} {v:g}" for e, v in RANDOM_RETURN.items())
     lines = ["Normalised score per env: (x - random) / (PPO mean - random), so PPO's mean over seeds is 1 "
              f"and a uniform random policy 0 ({randoms}); over the envs where the method has the most seeds, "
