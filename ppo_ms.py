@@ -732,7 +732,8 @@ def train(args):
             bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state}")
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here, and still write the agent and the summary
         interrupted = True
-    signal.signal(signal.SIGTERM, sigterm)
+    finally:  # whatever ends the loop, SIGTERM gets its old handler back
+        signal.signal(signal.SIGTERM, sigterm)
     bar.close()
     for env in envs:
         env.close()
