@@ -7,6 +7,9 @@
 # The full 10-seed study:
 #   ENVS="Hopper-v4 HalfCheetah-v4 BipedalWalker-v3 Ant-v4" SEEDS=10 DYNAMIC_SEEDS=5 TOTAL_TIMESTEPS=1000000 \
 #     EVAL_EPISODES=100 JOBS=2 RECORDS=results/runs ./run_all.sh
+# The paper's budget (5M steps, 500-episode test), with the trained agents kept:
+#   ENVS="Hopper-v4 Ant-v4 BipedalWalker-v3 HalfCheetah-v4" SEEDS=5 DYNAMIC_SEEDS=5 TOTAL_TIMESTEPS=5000000 \
+#     EVAL_EPISODES=500 JOBS=2 OUT=runs_5m RECORDS=results/runs_5m RECORD_AGENT=1 ./run_all.sh
 # A run that fails is named, with its log, at the end, and the script exits 1; a PPO_MS run whose PPO
 # threshold run did not finish does not start.
 set -euo pipefail
@@ -30,6 +33,7 @@ EVAL_EPISODES=${EVAL_EPISODES:-500}
 OUT=${OUT:-runs}
 RESULTS=${RESULTS:-results}
 RECORDS=${RECORDS:-}                 # a folder: each finished run's small records go to RECORDS/<run>/
+RECORD_AGENT=${RECORD_AGENT:-0}      # 1: the records also keep the trained agent, agent.pt (about 100 KB)
 EXTRA=${EXTRA:-}                     # flags added to every run
 WEAK="--num-steps 4000 --num-minibatches 1 --update-epochs 80 --gae-lambda 1.0 --no-norm-obs --no-norm-reward"
 case "$THRESHOLD_FROM" in
@@ -39,11 +43,13 @@ esac
 
 echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS'" \
      "SWEEP=$SWEEP QUESTIONS=$QUESTIONS THRESHOLD_FROM=$THRESHOLD_FROM DYNAMIC_SEEDS=$DYNAMIC_SEEDS" \
-     "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' EXTRA='$EXTRA'" >&2
+     "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' RECORD_AGENT=$RECORD_AGENT" \
+     "EXTRA='$EXTRA'" >&2
 
 # The files of a finished run: training's, and the noisy test's unless EVAL_EPISODES=0
 if [ "$EVAL_EPISODES" = 0 ]; then FILES=(summary.json progress.csv); else
   FILES=(summary.json progress.csv eval.json eval.csv); fi
+if [ "$RECORD_AGENT" = 1 ]; then FILES+=(agent.pt); fi
 finished() { [ -f "$OUT/$1/summary.json" ] && { [ "$EVAL_EPISODES" = 0 ] || [ -f "$OUT/$1/eval.json" ]; }; }
 
 # one job: <env> <preset> <seed> <method name> <base method or -> [flags...]; skipped when already done.
@@ -64,7 +70,8 @@ job() {
   fi
   line="test -f $OUT/$name/summary.json"
   if [ "$EVAL_EPISODES" != 0 ]; then line+=" -a -f $OUT/$name/eval.json"; fi
-  line="{ $line || { $threshold$run > $OUT/$name.log 2>&1; }; }"
+  # each line makes OUT itself, so that it also runs alone (a fresh clone, GNU parallel, a cluster node)
+  line="mkdir -p $OUT && { $line || { $threshold$run > $OUT/$name.log 2>&1; }; }"
   if [ -n "$RECORDS" ]; then
     local files; files=$(IFS=,; echo "${FILES[*]}")
     line+=" && mkdir -p $RECORDS/$name && cp $OUT/$name/{$files} $RECORDS/$name/"
