@@ -21,11 +21,17 @@ if [ "${QUICK:-0}" = 1 ]; then
 fi
 ENVS=${ENVS:-"BipedalWalker-v3 Ant-v4 Hopper-v4 HalfCheetah-v4"}
 SEEDS=${SEEDS:-3}
+# the seeds themselves (the factor study's tuning seeds: SEED_LIST="101 102 103"); SEEDS=N gives 1..N
+SEED_LIST=${SEED_LIST:-$(seq 1 "$SEEDS")}
 TOTAL_TIMESTEPS=${TOTAL_TIMESTEPS:-5000000}
 JOBS=${JOBS:-$(nproc)}
 PRESETS=${PRESETS:-standard}
 SWEEP=${SWEEP:-0}                    # 1: the factor sweep of Fig. 3 on SWEEP_ENVS
 SWEEP_ENVS=${SWEEP_ENVS:-Hopper-v4}
+# the sweep's factors, Fig. 3's [0, 1) in steps of 0.05 unless given (the ppo_ms runs are factor 0.8)
+FACTORS=${FACTORS:-"0.00 0.05 0.10 0.15 0.20 0.25 0.30 0.35 0.40 0.45 0.50 0.55 0.60 0.65 0.70 0.75 0.80 0.85
+  0.90 0.95"}
+FACTORS=$(echo $FACTORS)
 QUESTIONS=${QUESTIONS:-0}            # 1: selected vs mixture, dynamic threshold, weak base, on Hopper-v4
 THRESHOLD_FROM=${THRESHOLD_FROM:-seed}  # PPO_MS threshold from: seed, its own seed's PPO run; all, all seeds
 DYNAMIC_SEEDS=${DYNAMIC_SEEDS:-0}    # K: also PPO_MS with the dynamic threshold, seeds 1..K, on every env
@@ -34,6 +40,7 @@ OUT=${OUT:-runs}
 RESULTS=${RESULTS:-results}
 RECORDS=${RECORDS:-}                 # a folder: each finished run's small records go to RECORDS/<run>/
 RECORD_AGENT=${RECORD_AGENT:-0}      # 1: the records also keep the trained agent, agent.pt (about 100 KB)
+EVAL_BEST=${EVAL_BEST:-0}            # 1: --save-best, and the noisy test of agent_best.pt too (eval_best.*)
 EXTRA=${EXTRA:-}                     # flags added to every run
 WEAK="--num-steps 4000 --num-minibatches 1 --update-epochs 80 --gae-lambda 1.0 --no-norm-obs --no-norm-reward"
 case "$THRESHOLD_FROM" in
@@ -44,13 +51,18 @@ esac
 echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS'" \
      "SWEEP=$SWEEP QUESTIONS=$QUESTIONS THRESHOLD_FROM=$THRESHOLD_FROM DYNAMIC_SEEDS=$DYNAMIC_SEEDS" \
      "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' RECORD_AGENT=$RECORD_AGENT" \
-     "EXTRA='$EXTRA'" >&2
+     "EVAL_BEST=$EVAL_BEST SEED_LIST='$(echo $SEED_LIST)' FACTORS='$FACTORS' EXTRA='$EXTRA'" >&2
+if [ "$EVAL_BEST" = 1 ] && [ "$EVAL_EPISODES" = 0 ]; then
+  echo "error: EVAL_BEST=1 needs EVAL_EPISODES > 0" >&2; exit 2
+fi
 
 # The files of a finished run: training's, and the noisy test's unless EVAL_EPISODES=0
 if [ "$EVAL_EPISODES" = 0 ]; then FILES=(summary.json progress.csv); else
   FILES=(summary.json progress.csv eval.json eval.csv); fi
 if [ "$RECORD_AGENT" = 1 ]; then FILES+=(agent.pt); fi
-finished() { [ -f "$OUT/$1/summary.json" ] && { [ "$EVAL_EPISODES" = 0 ] || [ -f "$OUT/$1/eval.json" ]; }; }
+if [ "$EVAL_BEST" = 1 ]; then FILES+=(eval_best.json eval_best.csv); fi
+finished() { [ -f "$OUT/$1/summary.json" ] && { [ "$EVAL_EPISODES" = 0 ] || [ -f "$OUT/$1/eval.json" ]; } &&
+  { [ "$EVAL_BEST" = 0 ] || [ -f "$OUT/$1/eval_best.json" ]; }; }
 
 # one job: <env> <preset> <seed> <method name> <base method or -> [flags...]; skipped when already done.
 # With a base method, --ppo-best-return is read first (Eq. 5.1): from the base's run of the same seed, or
@@ -61,6 +73,7 @@ job() {
   run="$PY ppo_ms.py --env-id $env --seed $seed --total-timesteps $TOTAL_TIMESTEPS --std-preset $preset"
   run+=" --exp-name $method --run-name $name --output-dir $OUT --eval-episodes $EVAL_EPISODES --no-progress"
   run+=" $EXTRA $*"
+  if [ "$EVAL_BEST" = 1 ]; then run+=" --save-best"; fi
   if [ "$base" != - ]; then
     threshold="t=\$($PY report.py best-return --runs $OUT --env-id $env --preset $preset --exp-name $base"
     if [ "$THRESHOLD_FROM" = seed ]; then threshold+=" --seed $seed"
@@ -72,6 +85,14 @@ job() {
   if [ "$EVAL_EPISODES" != 0 ]; then line+=" -a -f $OUT/$name/eval.json"; fi
   # each line makes OUT itself, so that it also runs alone (a fresh clone, GNU parallel, a cluster node)
   line="mkdir -p $OUT && { $line || { $threshold$run > $OUT/$name.log 2>&1; }; }"
+  if [ "$EVAL_BEST" = 1 ]; then  # the early-stopped agent's test, in OUT/<run>/best/, then beside eval.json
+    local best="$PY ppo_ms.py --eval-only --checkpoint $OUT/$name/agent_best.pt"
+    best+=" --eval-episodes $EVAL_EPISODES --output-dir $OUT/$name --run-name best $EXTRA"
+    best+=" >> $OUT/$name.log 2>&1"
+    best+=" && mv $OUT/$name/best/eval.json $OUT/$name/eval_best.json"
+    best+=" && mv $OUT/$name/best/eval.csv $OUT/$name/eval_best.csv"
+    line+=" && { test -f $OUT/$name/eval_best.json || { $best; }; }"
+  fi
   if [ -n "$RECORDS" ]; then
     local files; files=$(IFS=,; echo "${FILES[*]}")
     line+=" && mkdir -p $RECORDS/$name && cp $OUT/$name/{$files} $RECORDS/$name/"
@@ -80,13 +101,15 @@ job() {
 }
 
 ppo_phase() {
-  for preset in $PRESETS; do for env in $ENVS; do for seed in $(seq 1 "$SEEDS"); do
+  for preset in $PRESETS; do for env in $ENVS; do for seed in $SEED_LIST; do
     job "$env" "$preset" "$seed" ppo - --no-ms
-    if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then job "$env" "$preset" "$seed" ppo_weak - --no-ms $WEAK; fi
+    if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then
+      job "$env" "$preset" "$seed" ppo_weak - --no-ms $WEAK
+    fi
   done; done; done
 }
 ms_phase() {
-  for preset in $PRESETS; do for env in $ENVS; do for seed in $(seq 1 "$SEEDS"); do
+  for preset in $PRESETS; do for env in $ENVS; do for seed in $SEED_LIST; do
     job "$env" "$preset" "$seed" ppo_ms ppo
     if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then
       job "$env" "$preset" "$seed" ppo_ms_selected ppo --behavior-logprob selected
@@ -94,7 +117,7 @@ ms_phase() {
       job "$env" "$preset" "$seed" ppo_ms_weak ppo_weak $WEAK
     fi
     if [ "$SWEEP" = 1 ] && [[ " $SWEEP_ENVS " == *" $env "* ]]; then
-      for f in 0.00 0.05 0.10 0.15 0.20 0.25 0.30 0.35 0.40 0.45 0.50 0.55 0.60 0.65 0.70 0.75 0.80 0.85 0.90 0.95; do
+      for f in $FACTORS; do
         job "$env" "$preset" "$seed" "ppo_ms_f$f" ppo --ms-threshold-factor "$f"
       done
     fi
@@ -129,7 +152,7 @@ run_phase() {
   local lines name
   lines=$(cat)
   printf '%s\n' "$lines" | tr '\n' '\0' | xargs -0 -r -n 1 -P "$JOBS" bash -c || true
-  for name in $(printf '%s\n' "$lines" | grep -o -e '--run-name [^ ]*' | cut -d ' ' -f 2); do
+  for name in $(printf '%s\n' "$lines" | grep -o -e '--run-name [^ ]*__[^ ]*' | cut -d ' ' -f 2); do
     if ! finished "$name"; then
       failed+=("$name")
       echo "run_all.sh: run $name failed, log: $OUT/$name.log" >&2
