@@ -1,15 +1,16 @@
 """Tables and figures of the paper's study from run folders (run_all.sh writes them).
 
-    python report.py --runs runs --out results [--expect-seeds 10] [--readme README.md]
+    python report.py --runs runs --out results [--expect-seeds 10] [--readme README.md] [--no-figures]
     python report.py best-return --runs runs --env-id Hopper-v4 [--preset standard --exp-name ppo --seed 1]
     python report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
     python report.py reference-returns --runs results/runs    # ppo_ms.py's REFERENCE_BEST_RETURNS
     python report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
 
-One run (one seed, one agent) is the unit and gives one number per score: its final average training return
-and its noisy-test mean. Groups of 5 or more seeds get an IQM with a stratified-bootstrap 95% CI, and
-probabilities of improvement get CIs (rliable, Agarwal et al. 2021); smaller groups get the mean and every
-seed's value, with no IQM and no CI.
+One run (one seed, one agent) is the unit and gives one number per score: its final average training return,
+the area under its learning curve and its noisy-test mean. Groups of 5 or more seeds get an IQM with a
+stratified-bootstrap 95% CI, and probabilities of improvement get CIs (rliable, Agarwal et al. 2021); smaller
+groups get the mean and every seed's value, with no IQM and no CI. PPO_MS and PPO are compared as pairs by
+seed, with the tests the README declares ("The declared tests"); from Python, report(runs_dir, out_dir).
 """
 import argparse
 import contextlib
@@ -19,6 +20,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 
@@ -28,7 +30,10 @@ BOOTSTRAP_REPS, BOOTSTRAP_SEED = 2000, 0
 #   python report.py random-return --env-id ENV --episodes 100 --seed 0
 # Ant-v4's random episodes end early (139 steps on average) when the torso leaves the healthy height range.
 RANDOM_RETURN = {"Hopper-v4": 17.67, "HalfCheetah-v4": -282.49, "BipedalWalker-v3": -102.82, "Ant-v4": -46.95}
-SCORES = {"final_avg_return": "final average training return", "test_mean": "noisy-test mean"}
+SCORES = {"final_avg_return": "final average training return", "auc": "learning curve's AUC",
+          "test_mean": "noisy-test mean"}
+SHORT = {"final_avg_return": "training return", "auc": "AUC", "test_mean": "noisy test"}
+PRIMARY = ("final_avg_return", "test_mean")  # the declared primary tests; the AUC's is secondary
 # The paper's numbers, (PPO, PPO_MS): Table 2's final average training return, Table 3's noisy-test mean
 PAPER = {"final_avg_return": {"BipedalWalker-v3": (150.21, 190.15), "Ant-v4": (800.32, 1100.42),
                               "Hopper-v4": (1450.77, 2270.31), "HalfCheetah-v4": (1179.65, 1730.74)},
@@ -37,6 +42,10 @@ PAPER = {"final_avg_return": {"BipedalWalker-v3": (150.21, 190.15), "Ant-v4": (8
 NAMES = {"ppo": "PPO", "ppo_ms": "PPO_MS", "ppo_ms_selected": "PPO_MS selected",
          "ppo_ms_dynamic": "PPO_MS dynamic", "ppo_weak": "PPO weak base", "ppo_ms_weak": "PPO_MS weak base"}
 PAPER_METHODS = ("ppo", "ppo_ms")  # the paper's figures; the study's questions get a figure of their own
+UNPAIRED = ("ppo_ms_dynamic",)  # their runs share only the first iteration with PPO's of the seed: not pairs
+# The declared tests (README): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS pairs, else
+# PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from default_rng(TEST_SEED)
+EXACT_MAX_PAIRS, PERMUTATIONS, TEST_RESAMPLES, TEST_SEED, ALPHA, TIE = 16, 100_000, 10_000, 0, 0.05, 1e-9
 README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
 # progress.csv's training columns: a PPO_MS run shares them with the PPO run of its seed until MS activates
 SHARED_COLUMNS = ("global_step", "episodic_return", "std", "learning_rate", "policy_loss", "value_loss",
@@ -75,9 +84,16 @@ def noisy_test(folder):
     return info, returns
 
 
+def area_under_curve(progress):
+    """The AUC score: the mean of progress.csv's episodic_return over every iteration that has one."""
+    returns = [float(r["episodic_return"]) for r in progress if r.get("episodic_return", "") != ""]
+    return float(np.mean(returns)) if returns else None
+
+
 def load_runs(runs_dir):
     """(finished, unfinished) runs. A run is a folder under runs_dir or a <name>.log there; it finished when
-    its summary.json exists and does not say interrupted. Finished runs carry progress.csv and test_mean."""
+    its summary.json exists and does not say interrupted. Finished runs carry progress.csv, auc and
+    test_mean."""
     if not os.path.isdir(runs_dir):
         raise ReportError(f"no folder {runs_dir!r}")
     entries = os.listdir(runs_dir)
@@ -96,6 +112,7 @@ def load_runs(runs_dir):
             unfinished.append({**run, "reason": "interrupted"})
             continue
         run["progress"] = read_csv(os.path.join(folder, "progress.csv"))
+        run["auc"] = area_under_curve(run["progress"])
         run["eval"], run["eval_returns"] = noisy_test(folder)
         run["test_mean"] = run["eval"].get("mean")
         finished.append(run)
@@ -182,30 +199,47 @@ def bootstrap_seed():
         np.random.set_state(state)
 
 
+def interquartile_mean(scores):
+    """rliable's metrics.aggregate_iqm (scipy's trim_mean of the pooled values, 25% cut on each side) in
+    numpy: rliable calls it once per resample, and scipy's overhead made it most of report.py's time."""
+    x = np.sort(np.ravel(scores))
+    cut = int(0.25 * len(x))
+    return np.array([x[cut:len(x) - cut].mean()])
+
+
 def iqm_ci(scores):
     """IQM of a runs x envs array (values pooled, 25% cut on each side), its stratified-bootstrap 95% CI."""
-    from rliable import library as rly, metrics
+    from rliable import library as rly
     x = np.asarray(scores, float).reshape(len(scores), -1)
     with bootstrap_seed():
-        point, ci = rly.get_interval_estimates({"x": x}, lambda s: np.array([metrics.aggregate_iqm(s)]),
-                                               reps=BOOTSTRAP_REPS)
+        point, ci = rly.get_interval_estimates({"x": x}, interquartile_mean, reps=BOOTSTRAP_REPS)
     return float(point["x"][0]), tuple(float(v) for v in np.ravel(ci["x"]))
+
+
+def probability_of_improvement(x, y):
+    """rliable's metrics.probability_of_improvement in numpy (it calls scipy once per env and resample): per
+    env, P(X > Y) + P(X = Y) / 2 over all pairs of runs (Mann-Whitney's U / (n m)), averaged over envs."""
+    x, y = x[:, None, :], y[None, :, :]
+    return float(np.mean(np.sum((x > y) + 0.5 * (x == y), axis=(0, 1)) / (x.shape[0] * y.shape[1])))
 
 
 def improvement(x, y, with_ci=True):
     """P(X > Y) of two runs x envs arrays (Mann-Whitney per env, averaged over envs), its 95% CI or None."""
-    from rliable import library as rly, metrics
+    from rliable import library as rly
     x, y = (np.asarray(a, float).reshape(len(a), -1) for a in (x, y))
     if not with_ci:
-        return float(metrics.probability_of_improvement(x, y)), None
+        return probability_of_improvement(x, y), None
     with bootstrap_seed():
-        point, ci = rly.get_interval_estimates({"p": (x, y)}, metrics.probability_of_improvement,
-                                               reps=BOOTSTRAP_REPS)
+        point, ci = rly.get_interval_estimates({"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS)
     return float(point["p"]), tuple(float(v) for v in np.ravel(ci["p"]))
 
 
-def interval(point, ci, digits=1):
-    return f"{point:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+def interval(point, ci, digits=1, sign=""):
+    return f"{point:{sign}.{digits}f} [{ci[0]:{sign}.{digits}f}, {ci[1]:{sign}.{digits}f}]"
+
+
+def fmt_p(p):
+    return "n/a" if p is None else f"{p:.1e}" if p < 1e-4 else f"{p:.4f}"
 
 
 def fmt(x, digits=1):
@@ -216,6 +250,84 @@ def fmt(x, digits=1):
 def iqm_cell(values, digits=1):
     """'IQM [CI]' of a tuple of per-seed values, or no number at all below MIN_SEEDS seeds."""
     return interval(*iqm_ci(values), digits=digits) if len(values) >= MIN_SEEDS else f"n/a (n < {MIN_SEEDS})"
+
+
+# ------------------------------------------------------------------------- statistics (the declared tests)
+def sign_flip_p(d):
+    """Two-sided sign-flip permutation p of mean(d): the share of sign patterns s with |mean(s d)| >=
+    |mean(d)| (ties within TIE count), over all 2^n patterns up to EXACT_MAX_PAIRS pairs, else
+    (1 + hits) / (1 + PERMUTATIONS) over random patterns."""
+    d = np.asarray(d, float)
+    if len(d) <= EXACT_MAX_PAIRS:
+        signs = 1 - 2 * ((np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1)
+        return float(np.mean(np.abs(signs @ d) / len(d) >= abs(d.mean()) - TIE))
+    signs = np.random.default_rng(TEST_SEED).choice([-1.0, 1.0], size=(PERMUTATIONS, len(d)))
+    return float((1 + np.sum(np.abs(signs @ d) / len(d) >= abs(d.mean()) - TIE)) / (1 + PERMUTATIONS))
+
+
+def label_permutation_p(samples):
+    """Two-sided permutation p of the mean over envs of mean(a) - mean(b), samples [(a, b)] one per env: the
+    method labels shuffled within each env, (1 + hits) / (1 + PERMUTATIONS)."""
+    rng = np.random.default_rng(TEST_SEED)
+    stat = np.zeros(PERMUTATIONS)
+    for a, b in samples:
+        pool = rng.permuted(np.tile(np.concatenate([a, b]), (PERMUTATIONS, 1)), axis=1)
+        stat += (pool[:, :len(a)].mean(1) - pool[:, len(a):].mean(1)) / len(samples)
+    observed = np.mean([np.mean(a) - np.mean(b) for a, b in samples])
+    return float((1 + np.sum(np.abs(stat) >= abs(observed) - TIE)) / (1 + PERMUTATIONS))
+
+
+def weighted_mean(strata):
+    return float(sum(w * np.mean(x) for w, x in strata))
+
+
+def bootstrap_ci(strata, reps=TEST_RESAMPLES):
+    """Percentile 95% CI of weighted_mean(strata), strata [(weight, values)], each stratum resampled with
+    replacement on its own: the envs of a pooled test, or the two groups of an unpaired comparison."""
+    rng = np.random.default_rng(TEST_SEED)
+    stat = np.zeros(reps)
+    for w, x in strata:
+        x = np.asarray(x, float)
+        stat += w * x[rng.integers(0, len(x), (reps, len(x)))].mean(1)
+    return tuple(float(v) for v in np.percentile(stat, [2.5, 97.5]))
+
+
+def holm(pvalues):
+    """Holm's step-down adjusted p-values in the given order (None: not a test): the k-th smallest p times
+    (m - k + 1), never below the adjusted p before it, at most 1."""
+    adjusted, running = list(pvalues), 0.0
+    ranked = sorted((p, k) for k, p in enumerate(pvalues) if p is not None)
+    for rank, (p, k) in enumerate(ranked):
+        running = adjusted[k] = max(running, min(1.0, (len(ranked) - rank) * p))
+    return adjusted
+
+
+def scipy_p(test, *samples, **kw):
+    """A scipy.stats test's two-sided p, or None where it is undefined (all differences zero, ...)."""
+    from scipy import stats
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            p = float(getattr(stats, test)(*samples, alternative="two-sided", **kw).pvalue)
+        except ValueError:  # too few runs for it
+            return None
+    return None if np.isnan(p) else p
+
+
+def pooled_test(strata):
+    """The declared pooled test of {env: differences}: n, mean, bootstrap CI (seeds resampled within each
+    env), sign-flip p, pairs above 0."""
+    d = np.concatenate(list(strata.values()))
+    return {"n": len(d), "mean": float(d.mean()), "ci": bootstrap_ci([(len(x) / len(d), x) for x in
+                                                                       strata.values()]),
+            "p": sign_flip_p(d), "above": int(np.sum(d > 0))}
+
+
+def outcome(p_adjusted, mean, name):
+    """A test's result: it passes when its Holm-adjusted p is below ALPHA, in the direction of its mean."""
+    if p_adjusted is None:
+        return "n/a"
+    return f"passes: {name} {'higher' if mean > 0 else 'lower'}" if p_adjusted < ALPHA else "does not pass"
 
 
 # ----------------------------------------------------------------------------- groups
@@ -273,24 +385,37 @@ def paper_value(key, score):
     env, name, preset = key
     if name not in PAPER_METHODS or preset != "standard":
         return None
-    return PAPER[score].get(env, (None, None))[name == "ppo_ms"]
+    return PAPER.get(score, {}).get(env, (None, None))[name == "ppo_ms"]
+
+
+def values_of(groups, key, score):
+    return [r[score] for r in scored(groups.get(key, []), score)]
+
+
+def scale(groups, env, preset, score, how="normalised"):
+    """What a difference on env is divided by: normalised, PPO's mean for this score minus the random return
+    (the normalised score's unit: PPO 1, random 0); standardised, the std (ddof 1) of PPO's seeds. None where
+    it is undefined or zero."""
+    x = values_of(groups, (env, "ppo", preset), score)
+    if how == "normalised":
+        value = np.mean(x) - RANDOM_RETURN[env] if x and env in RANDOM_RETURN else None
+    else:
+        value = np.std(x, ddof=1) if len(x) > 1 else None
+    return float(value) if value else None
 
 
 def matrix(groups, keys, score, normalise=False):
     """Runs x envs array of a score over the seeds all groups in keys have; normalised: PPO 1, random 0."""
     common = set.intersection(*({r["seed"] for r in scored(groups[k], score)} for k in keys))
     columns = []
-    for key in keys:
-        x = np.array([r[score] for r in scored(groups[key], score) if r["seed"] in common])
-        if normalise:
-            ppo_mean = np.mean([r[score] for r in scored(groups[(key[0], "ppo", key[2])], score)])
-            x = (x - RANDOM_RETURN[key[0]]) / (ppo_mean - RANDOM_RETURN[key[0]])
-        columns.append(x)
+    for env, name, preset in keys:
+        x = np.array([r[score] for r in scored(groups[(env, name, preset)], score) if r["seed"] in common])
+        columns.append((x - RANDOM_RETURN[env]) / scale(groups, env, preset, score) if normalise else x)
     return np.stack(columns, axis=1)
 
 
 def normalisable(groups, name):
-    """Envs with a random-policy return where PPO and the method both have runs with both scores."""
+    """Envs with a random-policy return where PPO and the method both have runs with every score."""
     return [env for env in sorted({k[0] for k in groups}) if env in RANDOM_RETURN and all(
         scored(groups.get((env, n, "standard"), []), s) for n in ("ppo", name) for s in SCORES)]
 
@@ -307,16 +432,43 @@ def paired_differences(groups, key, score):
     return [r[score] - base[r["seed"]] for r in scored(groups[key], score) if r["seed"] in base]
 
 
+def compared(groups, name, preset):
+    """The keys (env, name, preset) of a variant's groups that have runs and a base group to compare with."""
+    return [k for k in groups if k[1:] == (name, preset) and groups[k] and base_of(k) in groups]
+
+
+def pooled_differences(groups, name, preset, score, how="normalised"):
+    """{env: the paired differences divided by scale()}, over the envs with pairs and a scale."""
+    out = {}
+    for key in compared(groups, name, preset):
+        d, unit = paired_differences(groups, key, score), scale(groups, key[0], preset, score, how)
+        if d and unit:
+            out[key[0]] = np.array(d) / unit
+    return out
+
+
+def normalised_groups(groups, name, preset, score):
+    """{env: (the variant's values, PPO's values) divided by the normalised scale}: unpaired samples."""
+    out = {}
+    for key in compared(groups, name, preset):
+        a, b = (values_of(groups, k, score) for k in (key, base_of(key)))
+        unit = scale(groups, key[0], preset, score)
+        if a and b and unit:
+            out[key[0]] = (np.array(a) / unit, np.array(b) / unit)
+    return out
+
+
 # ----------------------------------------------------------------------------- tables
 def score_table(groups, score, seeds):
     """Table 2 or 3, one value per run: mean, IQM [95% CI] (5+ seeds), each seed's, PPO_MS minus PPO."""
-    lines = ["| env | method | seeds | mean | IQM [95% CI] | per seed | paper | minus PPO, per seed |",
-             "|-|-|-|-|-|-|-|-|"]
+    lines = header("env", "method", "seeds", "mean", "IQM [95% CI]", "per seed", "paper (5M steps)",
+                   "minus PPO, per seed")
     for key, g in groups.items():
         x = [r[score] for r in scored(g, score)]
-        paired = [f"{d:+.1f}" for d in paired_differences(groups, key, score)]
+        paired = ", ".join(f"{d:+.1f}" for d in paired_differences(groups, key, score))
         cells = [seeds(key, score), fmt(np.mean(x) if x else None), iqm_cell(tuple(x)),
-                 ", ".join(f"{v:.1f}" for v in x), fmt(paper_value(key, score), 2), ", ".join(paired)]
+                 ", ".join(f"{v:.1f}" for v in x), fmt(paper_value(key, score), 2),
+                 "not pairs" if key[1] in UNPAIRED else paired]
         lines.append(f"| {key[0]} | {label(*key[1:])} | {' | '.join(cells)} |")
     return lines
 
@@ -328,34 +480,160 @@ def noise_line(runs):
     return [f"Noise: {', '.join(noise) or 'none'}; episodes per agent: {', '.join(episodes) or 'none'}.", ""]
 
 
-def seeds_above(groups, keys, score):
-    """'k of n': of the seeds both the variant and its PPO have, those where the variant scored higher."""
-    diffs = [d for key, _ in keys for d in paired_differences(groups, key, score)]
-    return f"{sum(d > 0 for d in diffs)} of {len(diffs)}"
+def improvement_cell(groups, keys, score):
+    """rliable's P(variant > its base), unpaired, averaged over the keys' envs: 'P [95% CI]' (5+ seeds),
+    or 'P'."""
+    x, y = matrix(groups, keys, score), matrix(groups, [base_of(k) for k in keys], score)
+    if not (len(x) and len(y)):
+        return "n/a"
+    p = improvement(x, y, min(len(x), len(y)) >= MIN_SEEDS)
+    return fmt(p[0], 2) if p[1] is None else interval(*p, digits=2)
 
 
-def improvement_table(groups):
-    """P(PPO_MS variant > its PPO) per env and averaged over envs, for both scores (CIs: 5+ seeds each),
-    and the count of seeds where the variant beat the PPO run of the same seed."""
-    lines = ["| env | comparison | seeds | P, training return [95% CI] | P, noisy test [95% CI] | "
-             "seeds above PPO's same seed: training / noisy test |", "|-|-|-|-|-|-|"]
-    pairs = [(k, base_of(k)) for k in groups if k[1] in NAMES and base_of(k) in groups]
-    for variant in sorted({(k[1], k[2]) for k, _ in pairs}):
-        members = [(k, b) for k, b in pairs if (k[1], k[2]) == variant]
-        rows = [(k[0], [(k, b)]) for k, b in members]
-        full_envs = fullest(groups, [k for k, _ in members])
-        full = [(k, b) for k, b in members if k in full_envs]
-        rows += [(f"mean of {len(full)} envs", full)] if len(full) > 1 else []
-        for env, keys in rows:
-            cells, counts = [], []
-            for score in SCORES:
-                x, y = (matrix(groups, [pair[i] for pair in keys], score) for i in (0, 1))
-                counts.append(f"{len(x)} vs {len(y)}")
-                p = improvement(x, y, min(len(x), len(y)) >= MIN_SEEDS) if len(x) and len(y) else None
-                cells.append("n/a" if p is None else fmt(p[0], 2) if p[1] is None else interval(*p, digits=2))
-            above = " / ".join(seeds_above(groups, keys, score) for score in SCORES)
-            lines.append(f"| {env} | {label(*variant)} > {label(keys[0][1][1], variant[1])} | "
-                         f"{' / '.join(dict.fromkeys(counts))} | {' | '.join(cells)} | {above} |")
+def adjusted(tests):
+    """{score: Holm-adjusted p}: over the primary scores together; any other score is a family of its own."""
+    p = {s: t["p"] if t else None for s, t in tests.items()}
+    primary = dict(zip(PRIMARY, holm([p.get(s) for s in PRIMARY])))
+    return {s: primary[s] if s in PRIMARY else p[s] for s in tests}
+
+
+def names_of(name, preset):
+    """(the variant's label, its base's label)."""
+    return label(name, preset), label(base_of(("", name, preset))[1], preset)
+
+
+def header(*cells):
+    return ["| " + " | ".join(cells) + " |", "|" + "-|" * len(cells)]
+
+
+def pooled_row(score, t, p_holm, what, improvement_p, role=()):
+    """A row of a pooled test: score, [role], n, mean [95% CI], [pairs above 0], p, Holm p, result, P."""
+    above = [f"{t['above']} of {t['n']}"] if "above" in t else []
+    cells = [SCORES[score], *role, str(t["n"]), interval(t["mean"], t["ci"], 2, "+"), *above, fmt_p(t["p"]),
+             fmt_p(p_holm), outcome(p_holm, t["mean"], what), improvement_p]
+    return "| " + " | ".join(cells) + " |"
+
+
+def primary_tables(groups, name, preset):
+    """The declared pooled tests of a paired variant against PPO on normalised differences, and the
+    robustness check of the normalisation: (primary table, robustness table)."""
+    strata = {s: pooled_differences(groups, name, preset, s) for s in SCORES}
+    if not any(strata.values()):
+        return [], []
+    what, base = names_of(name, preset)
+    tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
+    holm_p = adjusted(tests)
+    envs = ", ".join(sorted(set().union(*strata.values())))
+    lines = [f"{what} minus {base} of the same seed, divided by {base}'s mean minus the random return on the "
+             f"env (d, the normalised score's difference: {base} 1, random 0), pooled over {envs}. p: "
+             "two-sided sign-flip permutation test of the mean of d (exact over all 2^n sign patterns up to "
+             f"{EXACT_MAX_PAIRS} pairs, else {PERMUTATIONS:,} random ones, seed {TEST_SEED}); CI: percentile "
+             f"bootstrap, seeds resampled within each env ({TEST_RESAMPLES:,} resamples, seed {TEST_SEED}). "
+             f"Holm over the {len(PRIMARY)} primary tests; a test passes when its Holm-adjusted p < {ALPHA}. "
+             "The AUC's test is secondary, a family of its own.", "",
+             *header("score", "test", "pairs", "mean of d [95% CI]", "pairs above 0", "p", "Holm p", "result",
+                     f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
+    for s, t in tests.items():
+        if t:
+            p_cell = improvement_cell(groups, fullest(groups, [(e, name, preset) for e in strata[s]]), s)
+            role = ["primary" if s in PRIMARY else "secondary"]
+            lines.append(pooled_row(s, t, holm_p[s], what, p_cell, role))
+    wilcoxon = {}
+    for s in PRIMARY:
+        d = np.concatenate(list(strata[s].values())) if strata[s] else np.zeros(0)
+        p = scipy_p("wilcoxon", d) if len(d) else None
+        wilcoxon[s] = None if p is None else {"n": len(d), "p": p, "mean": d.mean(), "median": np.median(d)}
+    standardised = {s: pooled_differences(groups, name, preset, s, "standardised") for s in PRIMARY}
+    checks = {"sign-flip, standardised differences": {s: pooled_test(x) if x else None
+                                                      for s, x in standardised.items()},
+              "Wilcoxon signed-rank, d": wilcoxon}
+    robust = [f"The same pooled test on standardised differences, (x_{what} - x_{base}) / the std (ddof 1) "
+              f"of {base}'s seeds on the env, and the two-sided Wilcoxon signed-rank test (scipy) on d; each "
+              "Holm over the primary scores.", "",
+              *header("check", "score", "pairs", "effect", "p", "Holm p", "result",
+                      "same result as the primary test")]
+    for check, results in checks.items():
+        check_p = adjusted(results)
+        for s, t in results.items():
+            if t and tests[s]:
+                effect = (f"median of d {t['median']:+.2f}" if "median" in t else
+                          f"mean {interval(t['mean'], t['ci'], 2, '+')} stds")
+                result = outcome(check_p[s], t["mean"], what)
+                same = "yes" if result == outcome(holm_p[s], tests[s]["mean"], what) else "no"
+                robust.append(f"| {check} | {SCORES[s]} | {t['n']} | {effect} | {fmt_p(t['p'])} | "
+                              f"{fmt_p(check_p[s])} | {result} | {same} |")
+    return lines, robust
+
+
+def unpaired_pooled_test(samples):
+    """{env: (a, b)} normalised: the mean over envs of mean(a) - mean(b), its CI (each group of each env
+    resampled on its own) and its label-permutation p."""
+    pairs = list(samples.values())
+    strata = [(sign / len(pairs), x) for a, b in pairs for sign, x in ((1.0, a), (-1.0, b))]
+    return {"n": f"{sum(len(a) for a, _ in pairs)} vs {sum(len(b) for _, b in pairs)}",
+            "mean": weighted_mean(strata), "ci": bootstrap_ci(strata), "p": label_permutation_p(pairs)}
+
+
+def secondary_table(groups, name, preset):
+    """The declared secondary test of an unpaired variant (the dynamic threshold) against PPO, pooled."""
+    samples = {s: normalised_groups(groups, name, preset, s) for s in SCORES}
+    if not any(samples.values()):
+        return []
+    what, base = names_of(name, preset)
+    tests = {s: unpaired_pooled_test(x) if x else None for s, x in samples.items()}
+    holm_p = adjusted(tests)
+    envs = ", ".join(sorted(set().union(*samples.values())))
+    lines = [f"Not pairs: {what}'s runs share only their first iteration with {base}'s of the same seed, so "
+             f"they are compared group against group. Over {envs}: the mean over envs of the difference of "
+             f"the normalised group means ({base} 1, random 0); CI: each group of each env resampled on its "
+             f"own ({TEST_RESAMPLES:,} resamples); p: the method labels shuffled within each env "
+             f"({PERMUTATIONS:,} times, seed {TEST_SEED}). Holm over the {len(PRIMARY)} scores as above (the "
+             "AUC: its own); a secondary test, never a primary claim.", "",
+             *header("score", "seeds", "mean difference [95% CI]", "p", "Holm p", "result",
+                     f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
+    for s, t in tests.items():
+        if t:
+            p_cell = improvement_cell(groups, fullest(groups, [(e, name, preset) for e in samples[s]]), s)
+            lines.append(pooled_row(s, t, holm_p[s], what, p_cell))
+    return lines
+
+
+def per_env_table(groups, name, preset, score):
+    """Descriptive rows, one per env: the variant against its base in the env's own units; paired by seed
+    (sign-flip p), or for an unpaired variant group against group (exact Mann-Whitney p); Holm over the
+    rows."""
+    what, base = names_of(name, preset)
+    paired, rows = name not in UNPAIRED, []
+    for key in sorted(compared(groups, name, preset)):
+        a, b = (values_of(groups, k, score) for k in (key, base_of(key)))
+        if paired:
+            d = paired_differences(groups, key, score)
+            strata, n, count = [(1.0, d)], len(d), f"{len(d)}"
+            above, p = [f"{sum(x > 0 for x in d)} of {len(d)}"], sign_flip_p(d) if d else None
+        else:
+            strata, n, count, above = [(1.0, a), (-1.0, b)], min(len(a), len(b)), f"{len(a)} vs {len(b)}", []
+            p = scipy_p("mannwhitneyu", a, b, method="exact") if n else None
+        if n:
+            mean = weighted_mean(strata)
+            diff = (interval(mean, bootstrap_ci(strata), sign="+") if n >= MIN_SEEDS else
+                    f"{mean:+.1f} (n < {MIN_SEEDS})")
+            rows.append((key, [count, fmt(np.mean(b)), diff, *above], p))
+    if not rows:
+        return []
+    if paired:
+        lines = [f"{what} minus {base} of the same seed, in the env's units. p: two-sided sign-flip test "
+                 f"(exact up to {EXACT_MAX_PAIRS} pairs); Holm over this table's rows. Descriptive.", "",
+                 *header("env", "pairs", f"{base} mean", "mean difference [95% CI]", "pairs above 0", "p",
+                         "Holm p", f"P({what} > {base}), unpaired [95% CI]")]
+    else:
+        lines = [f"Not pairs (they share only the first iteration): {what}'s mean minus {base}'s, in the "
+                 "env's units, each group resampled on its own. p: two-sided exact Mann-Whitney; Holm over "
+                 "this table's rows. Descriptive.", "",
+                 *header("env", "seeds", f"{base} mean", "difference of the means [95% CI]", "p", "Holm p",
+                         f"P({what} > {base}), unpaired [95% CI]")]
+    for (key, cells, p), p_holm in zip(rows, holm([p for *_, p in rows])):
+        cells += [fmt_p(p), fmt_p(p_holm), improvement_cell(groups, [key], score)]
+        lines.append(f"| {key[0]} | {' | '.join(cells)} |")
     return lines
 
 
@@ -365,8 +643,7 @@ def aggregate_table(groups):
     lines = ["Normalised score per env: (x - random) / (PPO mean - random), so PPO's mean over seeds is 1 "
              f"and a uniform random policy 0 ({randoms}); over the envs where the method has the most seeds, "
              "and the seeds all of them have.", "",
-             "| method | envs | seeds per env | IQM, training return [95% CI] | IQM, noisy test [95% CI] |",
-             "|-|-|-|-|-|"]
+             *header("method", "envs", "seeds per env", *(f"IQM, {SHORT[s]} [95% CI]" for s in SCORES))]
     for name in NAMES:
         keys = fullest(groups, [(e, name, "standard") for e in normalisable(groups, name)])
         if len(keys) < 2:
@@ -434,14 +711,14 @@ def questions_table(groups, envs, seeds):
     for key, g in groups.items():
         if key[0] not in envs or key[1] not in NAMES or key[2] != "standard" or not g:
             continue
-        x, tests = ([r[s] for r in scored(g, s)] for s in SCORES)
+        x, tests = ([r[s] for r in scored(g, s)] for s in PRIMARY)
         active = [r for r in g if key[1].startswith("ppo_ms") and r["ms_active_from_step"] is not None]
         shares = [f"{100 * np.mean([r[k] for r in active]):.2f}%" if active else "n/a"
                   for k in ("ms_sample_fraction", "ms_clip_share")]
         lines.append(f"| {key[0]} | {label(*key[1:])} | {seeds(key, 'final_avg_return')} | "
                      f"{fmt(np.mean(x) if x else None)} | {iqm_cell(tuple(x))} | "
                      f"{fmt(np.mean(tests) if tests else None)} | {' | '.join(shares)} |")
-    return lines
+    return lines if len(lines) > 4 else []
 
 
 def not_finished(runs, unfinished):
@@ -485,28 +762,48 @@ def mean_band(group, key):
     return grid, values.mean(0), values.min(0), values.max(0)
 
 
+def std_steps(runs):
+    """The steps where the std schedule steps down, read from progress.csv's std column: the iteration with
+    the new std starts at the step of the row before it."""
+    steps = set()
+    for r in runs:
+        rows = [row for row in r["progress"] if row.get("std", "") != ""]
+        steps |= {int(a["global_step"]) for a, b in zip(rows, rows[1:]) if a["std"] != b["std"]}
+    return sorted(steps)
+
+
 def draw_curves(ax, members, key):
     for lab, g in members:
         band = mean_band(g, key)
         if band:
             line, = ax.plot(band[0], band[1], label=f"{lab} ({len(g)} seeds)")
-            ax.fill_between(band[0], band[2], band[3], alpha=0.2)
-            starts = [r["ms_active_from_step"] for r in g if r.get("ms_active_from_step") is not None]
-            if starts:  # when MS first drew actions in any seed
-                ax.axvline(min(starts), color=line.get_color(), linestyle=":", linewidth=1)
+            ax.fill_between(band[0], band[2], band[3], color=line.get_color(), alpha=0.2)
+            starts = sorted(r["ms_active_from_step"] for r in g if r.get("ms_active_from_step") is not None)
+            if starts:  # every seed's activation as a tick on the top edge, their range shaded
+                ax.axvspan(starts[0], starts[-1], color=line.get_color(), alpha=0.12, linewidth=0)
+                ax.plot(starts, np.ones(len(starts)), "|", color=line.get_color(), markersize=12,
+                        markeredgewidth=1.5, transform=ax.get_xaxis_transform(), clip_on=False,
+                        label=f"{lab}: MS active from")
+    for k, step in enumerate(std_steps([r for _, g in members for r in g])):
+        ax.axvline(step, color="0.3", linestyle="--", linewidth=0.8, label=None if k else "std steps down")
     ax.set_xlabel("environment steps")
     if ax.get_lines():
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
     else:
         ax.text(0.5, 0.5, f"no {key} logged", ha="center", transform=ax.transAxes)
 
 
 def draw_violins(ax, members):
-    data = [(lab, [x for r in g for x in r["eval_returns"]]) for lab, g in members]
-    data = [(lab, d) for lab, d in data if d]
+    """Per method a violin of every episode of every agent, and over it a dot per agent: its mean (the
+    unit)."""
+    data = [(lab, [x for r in g for x in r["eval_returns"]], [r["test_mean"] for r in scored(g, "test_mean")])
+            for lab, g in members]
+    data = [d for d in data if d[1]]
     if data:
-        ax.violinplot([d for _, d in data], showmedians=True)
-        ax.set_xticks(range(1, len(data) + 1), [lab for lab, _ in data], rotation=20)
+        ax.violinplot([episodes for _, episodes, _ in data], showextrema=False)
+        for k, (_, _, means) in enumerate(data, start=1):
+            ax.scatter(k + np.linspace(-0.12, 0.12, len(means)), means, s=14, color="black", zorder=3)
+        ax.set_xticks(range(1, len(data) + 1), [lab for lab, _, _ in data], rotation=20)
 
 
 def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: True):
@@ -520,7 +817,8 @@ def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: 
         for ax, env in zip(row, envs):
             members = [(label(n, p), g) for (e, n, p), g in groups.items() if e == env and which(n) and g]
             draw_curves(ax, members, key) if key else draw_violins(ax, members)
-            ax.set(title=env, ylabel=ylabel)
+            ax.set_title(env, pad=10)  # above the activation ticks on the top edge
+            ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=11)
     save(fig, path)
@@ -533,7 +831,7 @@ def plot_profiles(groups, path):
     names = [n for n in NAMES if envs and normalisable(groups, n) == envs]
     if not names:
         return
-    fig, axes = pyplot().subplots(1, len(SCORES), figsize=(11, 4))
+    fig, axes = pyplot().subplots(1, len(SCORES), figsize=(5.5 * len(SCORES), 4))
     for ax, score in zip(axes, SCORES):
         scores = {NAMES[n]: matrix(groups, [(e, n, "standard") for e in envs], score, normalise=True)
                   for n in names}
@@ -572,58 +870,96 @@ def plot_sweep(groups, path):
 def draw_figures(runs, out_dir):
     groups, paper = groups_of(runs), lambda n: n in PAPER_METHODS
     path = lambda name: os.path.join(out_dir, name)
-    band = "mean over seeds, band: min-max, dotted: MS first active"
-    plot_per_env(groups, path("curves.png"), f"Training return ({band}; Fig. 4, 7-8)", ["episodic return"],
+    band = ("line: mean over seeds; band: min-max over seeds; ticks on the top edge and shading: each seed's "
+            "MS activation and their range; dashed: the std schedule's steps")
+    plot_per_env(groups, path("curves.png"), f"Training return (Fig. 4, 7-8)\n{band}", ["episodic return"],
                  ["episodic_return"], paper)
     plot_per_env(groups, path("violins.png"), "Noisy test of the trained agents, MS dropped, mean action "
-                 "(Fig. 5)", ["episode return"], which=paper)
+                 "(Fig. 5)\nviolins: every episode of every agent; dots: each agent's mean (the tables' "
+                 "unit)",
+                 ["episode return"], which=lambda n: n in PAPER_METHODS or n in UNPAIRED)
     plot_per_env(groups, path("penalty.png"), "Penalty of Eq. 4.5 (Fig. 6); below: its std-free part, the "
-                 "mean squared gap to the behaviour policy's mean", ["L^E, mean squared error",
+                 f"mean squared gap to the behaviour policy's mean\n{band}", ["L^E, mean squared error",
                                                                       "mean squared gap"],
                  ["penalty", "penalty_mean_gap"], lambda n: n == "ppo_ms")
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
     plot_per_env({k: g for k, g in groups.items() if k[0] in question_envs and k[2] == "standard"},
-                 path("questions.png"), "The study's questions\n(" + band + ")", ["episodic return"],
+                 path("questions.png"), "The study's questions\n" + band, ["episodic return"],
                  ["episodic_return"], lambda n: n in NAMES)
     plot_profiles(groups, path("profile.png"))
     plot_sweep(groups, path("sweep.png"))
 
 
 # ----------------------------------------------------------------------------- report
-def sections(runs, unfinished, expect=()):
+def budget_line(runs):
+    """The study's budget from the records' total_timesteps, and what the paper column holds."""
+    budgets = sorted({r["total_timesteps"] for r in runs if r.get("total_timesteps") is not None})
+    missing = sum(r.get("total_timesteps") is None for r in runs)
+    text = " / ".join(f"{b:,}" for b in budgets) or "not recorded"
+    missing = f"; {missing} runs do not record it" if missing and budgets else ""
+    return (f"Budget: {text} environment steps per run (the records' total_timesteps{missing}). Column "
+            "'paper': the paper's own numbers, at 5M steps (its Tables 2 and 3), whatever this study's "
+            "budget.")
+
+
+def sections(runs, unfinished, expect=(), primary="ppo_ms"):
     """[(title, lines, whether the README's block shows it)] of results.md."""
     groups = groups_of(runs, unfinished)
     seeds = seeds_counter(groups, unfinished, expect)
-    intro = version_lines(runs) + ["", f"{len(runs)} finished runs, {len(unfinished)} unfinished. Scores, "
-             "one number per run (the seed is the unit): the final average training return (mean of the last "
-             "10 training episodes) and the noisy-test mean of that agent. "
-             f"Groups of {MIN_SEEDS}+ seeds: IQM and 95% stratified-bootstrap CI over seeds (rliable, "
-             f"{BOOTSTRAP_REPS} resamples, seed {BOOTSTRAP_SEED}); smaller groups: the mean and each seed's "
-             "value. Seeds: runs with the score, of those expected. PPO_MS runs equal PPO's of the same seed "
-             "bit for bit until MS activates (results.md's pairing check tests it), so 'minus PPO' pairs "
-             "them by seed."]
+    intro = version_lines(runs) + ["", budget_line(runs), "", (
+        f"{len(runs)} finished runs, {len(unfinished)} unfinished. Scores, one number per run (the seed is "
+        "the unit): the final average training return (the mean return of the last 10 training episodes: the "
+        "behaviour policy's, its actions sampled with the schedule's fixed std and, for PPO_MS once MS is "
+        "active, a share 1 - p of them from MS), the learning curve's AUC (the mean of progress.csv's "
+        "episodic_return over every iteration that has one) and the noisy-test mean (the agent alone, its "
+        f"mean action, MS dropped). Groups of {MIN_SEEDS}+ seeds: IQM and 95% stratified-bootstrap CI over "
+        f"seeds (rliable, {BOOTSTRAP_REPS} resamples, seed {BOOTSTRAP_SEED}); smaller groups: the mean and "
+        "each seed's value. Seeds: runs with the score, of those expected. A PPO_MS run with the fixed "
+        "threshold equals PPO's of its seed bit for bit until MS activates (the pairing check below tests "
+        "it): they are analysed as pairs. PPO_MS dynamic's runs share only their first iteration with PPO's, "
+        "so they are not pairs and get unpaired statistics. The primary tests and the rule for every row: "
+        "the README's \"The declared tests\"; per-env rows are descriptive.")]
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
-    out = [("", intro, True), ("Unfinished runs", unfinished_table(runs, unfinished), True),
-           ("Table 2: final average training return", score_table(groups, "final_avg_return", seeds), True),
-           ("Table 3: noisy test, one value per agent (its mean over episodes)",
-            noise_line(runs) + score_table(groups, "test_mean", seeds), True),
-           ("Probability of improvement (rliable: Mann-Whitney over runs, averaged over envs)",
-            improvement_table(groups), True),
-           ("IQM over envs of normalised scores", aggregate_table(groups), True),
-           ("Table 4: sampling and clipping shares (after MS activated; mean over the seeds where it did)",
-            shares_table(groups, seeds), False),
-           ("Pairing check: PPO_MS's progress.csv against PPO's of the same seed",
-            pairing_table(groups), False),
-           ("The study's questions", questions_table(groups, question_envs, seeds) if question_envs else [],
-            False)]
+    presets = sorted({k[2] for k in groups}, key=lambda p: (p != "standard", p))
+    variants = [(n, p) for n in dict.fromkeys([primary, *NAMES]) for p in presets
+                if n != "ppo" and compared(groups, n, p)]
+    out = [("", intro, True), ("Unfinished runs", unfinished_table(runs, unfinished), True)]
+    for name, preset in variants:
+        what, base = names_of(name, preset)
+        if name == primary:
+            tests, robust = primary_tables(groups, name, preset)
+            out += [(f"Primary tests: {what} against {base}, paired by seed, pooled over envs", tests, True),
+                    (f"Robustness of the normalisation: {what} against {base}", robust, True)]
+        elif name in UNPAIRED:
+            out.append((f"Secondary test: {what} against {base}, unpaired, pooled over envs",
+                        secondary_table(groups, name, preset), True))
+    out += [("Table 2: final average training return", score_table(groups, "final_avg_return", seeds), False),
+            ("Learning curve: area under it (AUC, the mean training return over the run)",
+             score_table(groups, "auc", seeds), False),
+            ("Table 3: noisy test, one value per agent (its mean over episodes)",
+             noise_line(runs) + score_table(groups, "test_mean", seeds), False)]
+    for name, preset in variants:
+        what, base = names_of(name, preset)
+        how = "unpaired" if name in UNPAIRED else "paired by seed"
+        out += [(f"Per env: {what} against {base}, {how}: {SCORES[s]}",
+                 per_env_table(groups, name, preset, s), True) for s in SCORES]
+    out += [("IQM over envs of normalised scores", aggregate_table(groups), True),
+            ("Table 4: sampling and clipping shares (after MS activated; mean over the seeds where it did)",
+             shares_table(groups, seeds), False),
+            ("Pairing check: PPO_MS's progress.csv against PPO's of the same seed",
+             pairing_table(groups), False),
+            ("The study's questions", questions_table(groups, question_envs, seeds) if question_envs else [],
+             False)]
     return [part for part in out if part[1]]
 
 
-def write_report(runs, out_dir, unfinished=(), expect=()):
-    """results.md and the figures into out_dir; returns results.md's lines and its sections."""
+def write_report(runs, out_dir, unfinished=(), expect=(), figures=True, primary="ppo_ms"):
+    """results.md (and, with figures, the figures) into out_dir; returns results.md's lines and its
+    sections."""
     os.makedirs(out_dir, exist_ok=True)
-    parts = sections(runs, list(unfinished), expect)
-    draw_figures(runs, out_dir)
+    parts = sections(runs, list(unfinished), expect, primary)
+    if figures:
+        draw_figures(runs, out_dir)
     lines = ["# Results", ""]
     for title, body, _ in parts:
         lines += ([f"## {title}", ""] if title else []) + body + [""]
@@ -727,6 +1063,30 @@ def filmstrip_command(argv):
     strip.save(a.out, optimize=True)
 
 
+def report(runs_dir, out_dir, expect=(), readme=None, allow_mixed_versions=False, figures=True,
+           primary="ppo_ms"):
+    """One study's report: the runs folder's results.md (and figures) into out_dir, and with readme, the
+    README's results block. primary: the exp name whose pairs with PPO make the primary tests."""
+    runs, unfinished = load_runs(runs_dir)
+    versions = code_versions(runs)
+    if len(versions) > 1 and not allow_mixed_versions:
+        raise ReportError(f"runs of {len(versions)} versions of ppo_ms.py (sha256 {', '.join(versions)}); "
+                          "aggregate them anyway with --allow-mixed-versions")
+    if readme:
+        replace_between_markers(readme, [])  # refuse before writing anything
+    for name, why, log in not_finished(runs, unfinished):
+        print(f"report.py: unfinished run {name} ({why}), log: {log}", file=sys.stderr)
+    print("\n".join(version_lines(runs)))
+    lines, parts = write_report(runs, out_dir, unfinished, expect, figures, primary)
+    if readme:
+        results_md = os.path.relpath(os.path.join(out_dir, "results.md"),
+                                     os.path.dirname(os.path.abspath(readme)))
+        text = replace_between_markers(readme, readme_block(parts, results_md))
+        with open(readme, "w") as f:
+            f.write(text)
+    return lines
+
+
 def report_command(argv):
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -737,26 +1097,13 @@ def report_command(argv):
     parser.add_argument("--readme", help="rewrite the results block between this README's marker lines")
     parser.add_argument("--allow-mixed-versions", action="store_true",
                         help="aggregate runs of different ppo_ms.py versions (code_sha256)")
+    parser.add_argument("--primary", default="ppo_ms", metavar="EXP_NAME",
+                        help="the variant whose pairs with PPO make the primary tests (default ppo_ms)")
+    parser.add_argument("--no-figures", action="store_true", help="write results.md only")
     a = parser.parse_args(argv)
     if not all(e.split("=")[-1].isdigit() for e in a.expect_seeds):
         raise ReportError(f"--expect-seeds takes N or METHOD=N, not {' '.join(a.expect_seeds)}")
-    runs, unfinished = load_runs(a.runs)
-    versions = code_versions(runs)
-    if len(versions) > 1 and not a.allow_mixed_versions:
-        raise ReportError(f"runs of {len(versions)} versions of ppo_ms.py (sha256 {', '.join(versions)}); "
-                          "aggregate them anyway with --allow-mixed-versions")
-    if a.readme:
-        replace_between_markers(a.readme, [])  # refuse before writing anything
-    for name, why, log in not_finished(runs, unfinished):
-        print(f"report.py: unfinished run {name} ({why}), log: {log}", file=sys.stderr)
-    print("\n".join(version_lines(runs)))
-    _, parts = write_report(runs, a.out, unfinished, a.expect_seeds)
-    if a.readme:
-        results_md = os.path.relpath(os.path.join(a.out, "results.md"),
-                                     os.path.dirname(os.path.abspath(a.readme)))
-        text = replace_between_markers(a.readme, readme_block(parts, results_md))
-        with open(a.readme, "w") as f:
-            f.write(text)
+    report(a.runs, a.out, a.expect_seeds, a.readme, a.allow_mixed_versions, not a.no_figures, a.primary)
 
 
 def main(argv=None):

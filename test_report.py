@@ -1,12 +1,13 @@
 """Tests of report.py and run_all.sh on fake run folders (and one tiny real study, QUICK=1)."""
 import contextlib
 import io
+import itertools
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
-import time
 import types
 
 import numpy as np
@@ -66,9 +67,15 @@ def fake_group(root, env_id, exp_name, finals, offset=0.0, **kw):
                        [final + offset + d for d in (-1.0, 0.0, 1.0)], **kw)
 
 
-def report_of(root, out, expect=()):
+def report_of(root, out, expect=(), figures=False):
     runs, unfinished = report.load_runs(str(root))
-    return report.write_report(runs, str(out), unfinished, expect)[0]
+    return report.write_report(runs, str(out), unfinished, expect, figures=figures)[0]
+
+
+def section(lines, title):
+    """The lines of one section of results.md: from its title to the next."""
+    start = lines.index(title) + 1
+    return lines[start:next((k for k in range(start, len(lines)) if lines[k].startswith("## ")), len(lines))]
 
 
 def row(lines, env, method, section=None):
@@ -79,8 +86,14 @@ def row(lines, env, method, section=None):
 
 TABLE2, TABLE3 = "## Table 2: final average training return", "## Table 3: noisy test, one value per agent " \
                                                                  "(its mean over episodes)"
-IMPROVEMENT = "## Probability of improvement (rliable: Mann-Whitney over runs, averaged over envs)"
 AGGREGATE = "## IQM over envs of normalised scores"
+PRIMARY = "## Primary tests: PPO_MS against PPO, paired by seed, pooled over envs"
+ROBUSTNESS = "## Robustness of the normalisation: PPO_MS against PPO"
+SECONDARY = "## Secondary test: PPO_MS dynamic against PPO, unpaired, pooled over envs"
+PER_ENV = "## Per env: {} against PPO, {}: {}"
+PAIRED_FINAL, PAIRED_AUC, PAIRED_TEST = (PER_ENV.format("PPO_MS", "paired by seed", report.SCORES[s])
+                                         for s in ("final_avg_return", "auc", "test_mean"))
+DYNAMIC_TEST = PER_ENV.format("PPO_MS dynamic", "unpaired", "noisy-test mean")
 
 
 # ----------------------------------------------------------------------------- run_all.sh
@@ -125,10 +138,11 @@ def test_run_all_threshold_from_seed_or_all_and_dynamic_seeds(tmp_path):
 
 FAKE_PY = '''#!{python}
 """Stands in for python: ppo_ms.py writes a fake finished run (or fails for the names in FAIL);
-report.py runs as it is."""
+report.py runs as it is, its report without figures."""
 import json, os, sys
 if not sys.argv[1].endswith("ppo_ms.py"):
-    os.execv({python!r}, [{python!r}] + sys.argv[1:])
+    figures = ["--no-figures"] if sys.argv[2:3] == ["--runs"] else []
+    os.execv({python!r}, [{python!r}] + sys.argv[1:] + figures)
 args = dict(zip(sys.argv[2::1], sys.argv[3::1]))
 name, out = args["--run-name"], args["--output-dir"]
 if name in os.environ.get("FAIL", "").split():
@@ -183,25 +197,50 @@ def test_run_all_threshold_from_all_needs_every_ppo_seed(tmp_path):
     assert ant["ppo_best_return"] == 200.0  # the best over both seeds
 
 
-def test_run_all_quick_end_to_end(tmp_path):
+def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
+    """The tiny study end to end, as a cluster runs it: in a copy of the repository's files with no runs/, the
+    lines of QUICK=1 DRY_RUN=1 ./run_all.sh, phase 1's, then phase 2's (two at a time, as JOBS=2 would), then
+    the report line, each by bash; then run_all.sh itself finds every run done and starts none."""
     from ppo_ms import threshold_ms
-    start = time.time()
-    r = run_all(tmp_path, QUICK="1", JOBS="2")  # the two envs' runs side by side
-    assert r.returncode == 0, r.stderr
-    assert time.time() - start < 180
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    for name in ("ppo_ms.py", "report.py", "run_all.sh", "requirements.txt"):
+        shutil.copy2(os.path.join(HERE, name), fresh / name)
+    env = {k: v for k, v in os.environ.items() if k not in ("OUT", "RESULTS", "RECORDS")}
+    env.update(PY=sys.executable, OMP_NUM_THREADS="1", MPLBACKEND="Agg", QUICK="1")
+    bash = lambda line: subprocess.Popen(["bash", "-c", line], cwd=fresh, env=env, stdout=subprocess.PIPE,
+                                         stderr=subprocess.STDOUT, text=True)
+    grid = subprocess.run(["bash", "run_all.sh"], cwd=fresh, env={**env, "DRY_RUN": "1"}, capture_output=True,
+                          text=True, timeout=60).stdout.splitlines()
+    phase1 = grid.index(next(line for line in grid if line.startswith("# phase 1")))
+    phase2 = grid.index("# phase 2 (PPO_MS)")
+    phases = [grid[phase1 + 1:phase2], grid[phase2 + 1:-1]]
+    assert not (fresh / "runs").exists() and [len(p) for p in phases] == [2, 2] and "report.py" in grid[-1]
+    for lines in phases:
+        jobs = [bash(line) for line in lines]
+        outputs = [job.communicate(timeout=600)[0] for job in jobs]
+        assert [job.returncode for job in jobs] == [0, 0], outputs
+        for line in lines:
+            name = re.search(r"--run-name (\S+)", line).group(1)
+            assert (fresh / "runs" / name / "summary.json").is_file(), (name, outputs)
+    report_job = bash(grid[-1])
+    assert report_job.wait(timeout=600) == 0, report_job.communicate()[0]
     for env_id in ("Hopper-v4", "BipedalWalker-v3"):
-        for method in ("ppo", "ppo_ms"):
-            run_dir = tmp_path / "runs" / f"{env_id}__{method}__standard__s1"
-            assert (run_dir / "summary.json").is_file() and (run_dir / "eval.json").is_file(), run_dir
-        summary = lambda m: json.loads((tmp_path / "runs" / f"{env_id}__{m}__standard__s1" / "summary.json")
+        summary = lambda m: json.loads((fresh / "runs" / f"{env_id}__{m}__standard__s1" / "summary.json")
                                        .read_text())
-        ms_summary, ppo_summary = summary("ppo_ms"), summary("ppo")
-        assert ms_summary["ms_threshold"] == pytest.approx(threshold_ms(ppo_summary["best_return"], 0.8))
+        assert (fresh / "runs" / f"{env_id}__ppo_ms__standard__s1" / "eval.json").is_file()
+        threshold = threshold_ms(summary("ppo")["best_return"], 0.8)  # from the PPO run of its seed
+        assert summary("ppo_ms")["ms_threshold"] == pytest.approx(threshold)
     for name in ("curves.png", "violins.png", "penalty.png", "profile.png", "results.md"):
-        assert (tmp_path / "results" / name).stat().st_size > 0, name
-    # resumable: a second call finds every run done and starts none
-    again = run_all(tmp_path, QUICK="1")
-    assert again.returncode == 0 and " steps, final avg return" not in again.stdout
+        assert (fresh / "results" / name).stat().st_size > 0, name
+    assert "## Primary tests: PPO_MS against PPO" in (fresh / "results" / "results.md").read_text()
+    # resumable: run_all.sh finds every run done, trains none and reports again
+    summaries = sorted((fresh / "runs").glob("*/summary.json"))
+    written = [path.stat().st_mtime_ns for path in summaries]
+    again = subprocess.run(["bash", "run_all.sh"], cwd=fresh, env=env, capture_output=True, text=True,
+                           timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert len(summaries) == 4 and [path.stat().st_mtime_ns for path in summaries] == written
 
 
 # ----------------------------------------------------------------------------- report.py: tables
@@ -209,7 +248,7 @@ def test_report_tables_match_direct_computation(tmp_path):
     finals = {"ppo": [10.0, 30.0, 20.0, 100.0], "ppo_ms": [15.0, 25.0, 35.0, 45.0]}
     for method, values in finals.items():
         fake_group(tmp_path / "runs", "Hopper-v4", method, values, offset=3.0)
-    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    lines = report_of(tmp_path / "runs", tmp_path / "out", figures=True)
     text = (tmp_path / "out" / "results.md").read_text()
     ppo, ms = row(lines, "Hopper-v4", "PPO", TABLE2), row(lines, "Hopper-v4", "PPO_MS", TABLE2)
     # | env | method | seeds | mean | IQM [95% CI] | per seed | paper | minus PPO, per seed |
@@ -233,7 +272,7 @@ def test_report_tables_match_direct_computation(tmp_path):
 def test_report_questions_table(tmp_path):
     for method, finals in (("ppo", [1.0, 2.0]), ("ppo_ms", [3.0, 4.0]), ("ppo_ms_dynamic", [5.0, 7.0])):
         fake_group(tmp_path / "runs", "Hopper-v4", method, finals, offset=1.0)
-    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    lines = report_of(tmp_path / "runs", tmp_path / "out", figures=True)
     start = lines.index("## The study's questions")
     rows = [l for l in lines[start:] if l.startswith("| Hopper-v4 |")]
     assert [r.split("|")[2].strip() for r in rows] == ["PPO", "PPO_MS", "PPO_MS dynamic"]
@@ -267,8 +306,12 @@ def test_probability_of_improvement_of_shifted_samples(tmp_path):
     assert report.improvement(a + 2.5, a, with_ci=False) == (pytest.approx(0.88), None)  # 22 of 25 pairs
     fake_group(tmp_path / "runs", "Hopper-v4", "ppo", a.tolist())
     fake_group(tmp_path / "runs", "Hopper-v4", "ppo_ms", (a + 10).tolist(), offset=-20.0)  # tested below PPO
-    cells = row(report_of(tmp_path / "runs", tmp_path / "out"), "Hopper-v4", "PPO_MS > PPO", IMPROVEMENT)
-    assert cells[3:7] == ["5 vs 5", "1.00 [1.00, 1.00]", "0.00 [0.00, 0.00]", "5 of 5 / 0 of 5"]
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    # | env | pairs | PPO mean | mean difference [95% CI] | pairs above 0 | p | Holm p | P, unpaired |
+    assert row(lines, "Hopper-v4", "5", PAIRED_FINAL)[3:] == ["3.0", "+10.0 [+10.0, +10.0]", "5 of 5",
+                                                             "0.0625", "0.0625", "1.00 [1.00, 1.00]", ""]
+    assert row(lines, "Hopper-v4", "5", PAIRED_TEST)[4:] == ["-10.0 [-10.0, -10.0]", "0 of 5", "0.0625",
+                                                            "0.0625", "0.00 [0.00, 0.00]", ""]
 
 
 def test_small_groups_get_each_seed_not_an_iqm_or_ci(tmp_path):
@@ -279,7 +322,8 @@ def test_small_groups_get_each_seed_not_an_iqm_or_ci(tmp_path):
         ppo = row(lines, "Hopper-v4", "PPO", table)
         assert ppo[5] == "n/a (n < 5)" and not any("[" in c for c in ppo) and float(ppo[4]) == 30.0
     assert row(lines, "Hopper-v4", "PPO", TABLE2)[6] == "10.0, 20.0, 60.0"
-    assert row(lines, "Hopper-v4", "PPO_MS > PPO", IMPROVEMENT)[4] == "0.56"  # 5 of 9 pairs, no CI
+    assert row(lines, "Hopper-v4", "3", PAIRED_FINAL)[4] == "-8.0 (n < 5)"  # the mean difference, no CI
+    assert row(lines, "Hopper-v4", "3", PAIRED_FINAL)[8] == "0.56"  # P: 5 of 9 pairs of runs, no CI
 
 
 def test_aggregate_over_envs_normalises_by_ppo_and_random(tmp_path):
@@ -296,26 +340,28 @@ def test_aggregate_over_envs_normalises_by_ppo_and_random(tmp_path):
     ppo = next(l for l in lines if l.startswith("| PPO | Ant-v4, Hopper-v4 |"))
     assert "| mean 1.00 (n < 5) |" in ppo
     assert any("(x - random) / (PPO mean - random)" in l for l in lines)
-    both = row(lines, "mean of 2 envs", "PPO_MS > PPO", IMPROVEMENT)
+    # | score | test | pairs | mean of d [95% CI] | pairs above 0 | p | Holm p | result | P, unpaired, mean |
+    both = row(lines, "final average training return", "primary", PRIMARY)
     # P = (1 + 2 of 4 pairs) / 2; by seed, PPO_MS is above PPO but for Ant's seed 1
-    assert both[4] == "0.75" and both[6] == "3 of 4 / 3 of 4"
+    assert both[5] == "3 of 4" and both[9] == "0.75"
     fake_group(tmp_path / "runs", "HalfCheetah-v4", "ppo", [0.0, 0.0])  # an env still filling up, PPO_MS
     fake_group(tmp_path / "runs", "HalfCheetah-v4", "ppo_ms", [99.0])  # at 1 seed: left out of the averages
     lines = report_of(tmp_path / "runs", tmp_path / "out")
     assert row(lines, "PPO_MS", "Ant-v4, Hopper-v4", AGGREGATE)[4] == f"mean {expected:.2f} (n < 5)"
-    assert row(lines, "mean of 2 envs", "PPO_MS > PPO", IMPROVEMENT)[4] == "0.75"
-    assert row(lines, "HalfCheetah-v4", "PPO_MS > PPO", IMPROVEMENT)[6] == "1 of 1 / 1 of 1"
+    both = row(lines, "final average training return", "primary", PRIMARY)
+    assert both[9] == "0.75" and both[5] == "4 of 5"  # P's mean leaves it out; the test takes every pair
+    assert row(lines, "HalfCheetah-v4", "1", PAIRED_FINAL)[5] == "1 of 1"
 
 
 # ----------------------------------------------------------------------------- report.py: refusing, listing
 def test_mixed_code_versions_are_refused_unless_allowed(tmp_path):
     write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 1, 5.0, [5.0], [5.0], code_sha256="aaaa")
     write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 2, 6.0, [6.0], [6.0], code_sha256="bbbb")
-    refused = run_report("--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"))
+    refused = run_report("--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--no-figures")
     assert refused.returncode == 2 and refused.stderr.count("\n") == 1 and refused.stderr.startswith("error:")
     assert "aaaa" in refused.stderr and "bbbb" in refused.stderr and not (tmp_path / "out").exists()
     allowed = run_report("--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
-                         "--allow-mixed-versions")
+                         "--allow-mixed-versions", "--no-figures")
     assert allowed.returncode == 0, allowed.stderr
     text = (tmp_path / "out" / "results.md").read_text()
     assert "sha256 aaaa (1 runs, git abc1234)" in text and "sha256 bbbb" in text
@@ -335,7 +381,7 @@ def test_unfinished_runs_are_listed_not_dropped(tmp_path):
     write_fake_run(runs, "Ant-v4", "ppo", 1, 5.0, [5.0], [5.0], interrupted=True)
     (runs / "Hopper-v4__ppo__standard__s3" / "eval.json").unlink()
     (runs / "Hopper-v4__ppo__standard__s3" / "eval.csv").unlink()  # trained, never noise-tested
-    r = run_report("--runs", str(runs), "--out", str(tmp_path / "out"))
+    r = run_report("--runs", str(runs), "--out", str(tmp_path / "out"), "--no-figures")
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "out" / "results.md").read_text()
     for name, why in (("Hopper-v4__ppo_ms__standard__s2", "no summary.json"),
@@ -361,13 +407,14 @@ def test_readme_block_is_replaced_between_the_markers_only(tmp_path):
     before, after = "# Title\n\nSome text.\n\n<!-- results:begin -->\n", "<!-- results:end -->\n\nMore text\n"
     readme = tmp_path / "README.md"
     readme.write_text(before + "old results\n" + after)
-    flags = ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--readme", str(readme)]
+    flags = ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--readme", str(readme),
+             "--no-figures"]
     assert run_report(*flags).returncode == 0
     text = readme.read_text()
     assert text.startswith(before) and text.endswith(after) and "old results" not in text
     block = text[len(before):-len(after)]
-    assert "**Table 2: final average training return**" in block
-    assert "| Hopper-v4 | PPO_MS | 2 of 2 |" in block
+    assert f"**{PRIMARY[3:]}**" in block and f"**{PAIRED_FINAL[3:]}**" in block
+    assert "| Hopper-v4 | 2 | 1.5 | +2.0 (n < 5) | 2 of 2 |" in block and "Table 2" not in block
     assert "Code: ppo_ms.py sha256 c0de" in block and "Table 4" not in block and "`out/results.md`" in block
     assert run_report(*flags).returncode == 0 and readme.read_text() == text  # the same runs, the same block
     readme.write_text("# Title\nno markers\n")
@@ -502,3 +549,253 @@ def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_study():
     assert {env: value for env, (value, _, _) in table.items()} == ppo_ms.REFERENCE_BEST_RETURNS
     assert [(sorted(seeds), budgets) for _, seeds, budgets in table.values()] == [
         (list(range(1, 11)), ["1000000"])] * 4
+
+
+# ----------------------------------------------------------------------------- report.py: the declared tests
+def sign_flip_by_enumeration(d):
+    """The two-sided sign-flip p written out: every sign pattern, |mean(s d)| >= |mean(d)| up to 1e-9."""
+    d = np.asarray(d, float)
+    stats = np.array([abs(np.mean(np.array(s) * d)) for s in itertools.product((1, -1), repeat=len(d))])
+    return float(np.mean(stats >= abs(d.mean()) - 1e-9))
+
+
+def numpy_bootstrap(columns, statistic, size=0.95, reps=4000, seed=1):
+    """A plain-numpy stratified bootstrap: each column resampled with replacement on its own, then the
+    percentile interval of statistic(resampled columns)."""
+    rng = np.random.default_rng(seed)
+    stats = [statistic([c[rng.integers(0, len(c), len(c))] for c in columns]) for _ in range(reps)]
+    return np.percentile(stats, [50 - 50 * size, 50 + 50 * size])
+
+
+def iqm(columns):
+    x = np.sort(np.concatenate(columns))
+    cut = len(x) // 4
+    return x[cut:len(x) - cut].mean()
+
+
+def cell_interval(cell):
+    """'1.08 [0.95, 1.20]' -> (1.08, 0.95, 1.20)."""
+    point, low, high = re.fullmatch(r"(\S+) \[(\S+), (\S+)\]", cell).groups()
+    return float(point), float(low), float(high)
+
+
+def test_sign_flip_p_exact_by_hand():
+    assert report.sign_flip_p([0.5, 1.0, 2.0, 0.1]) == 2 / 16  # only all + and all - reach |mean(d)|
+    assert report.sign_flip_p([-0.5, -1.0, -2.0, -0.1]) == 2 / 16  # two-sided
+    assert report.sign_flip_p([1.0, 2.0, 3.0, -0.5]) == 4 / 16  # +-(1, 2, 3, -0.5) and +-(1, 2, 3, 0.5)
+    assert report.sign_flip_p([0.0, 1.0, 2.0]) == 4 / 8  # flipping the zero ties with the observed mean
+    assert report.sign_flip_p([1.0, -1.0]) == 1.0
+    d = np.random.default_rng(5).normal(0.3, 1.0, size=9)
+    assert report.sign_flip_p(d) == pytest.approx(sign_flip_by_enumeration(d), abs=1e-12)
+    assert report.sign_flip_p(np.arange(1.0, 17.0)) == 2 / 2 ** 16  # 16 pairs: still exact
+
+
+def test_sign_flip_p_monte_carlo_above_16_pairs_with_its_fixed_seed():
+    d = np.random.default_rng(7).normal(0.4, 1.0, size=17)
+    p = report.sign_flip_p(d)
+    assert p == report.sign_flip_p(d)  # the fixed seed: the same p every time
+    hits = p * (1 + report.PERMUTATIONS) - 1
+    assert report.PERMUTATIONS == 100_000  # p = (1 + hits) / (1 + N): a whole number of hits
+    assert hits == pytest.approx(round(hits), abs=1e-6)
+    assert p == pytest.approx(sign_flip_by_enumeration(d), abs=0.006)  # the exact p of 2^17 patterns
+    tiny = report.sign_flip_p(np.arange(1.0, 21.0))  # exact: 2 / 2^20; Monte Carlo: never below 1 / (1 + N)
+    assert 1 / (1 + report.PERMUTATIONS) <= tiny < 1e-4 and tiny != 2 / 2 ** 20
+
+
+def test_holm_on_given_p_values():
+    assert report.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])  # 0.04 x 1 < 0.03 x 2
+    assert report.holm([0.01, 0.02, 0.03, 0.04]) == pytest.approx([0.04, 0.06, 0.06, 0.06])
+    assert report.holm([0.04, 0.01]) == pytest.approx([0.04, 0.02])  # in the given order
+    assert report.holm([0.6, 0.7]) == [1.0, 1.0]  # at most 1
+    assert report.holm([None, 0.02, 0.01]) == [None, pytest.approx(0.02), pytest.approx(0.02)]  # None: none
+    assert report.holm([0.3]) == [0.3] and report.holm([]) == []
+
+
+def test_bootstrap_ci_covers_the_mean_on_both_sides_and_is_stratified():
+    x = np.array([0.2, 0.5, 0.9, 1.4, 0.3, 0.8])
+    low, high = report.bootstrap_ci([(1.0, x)])
+    assert 0 < low < x.mean() < high  # all positive: the CI lies above 0 and holds the mean
+    assert report.bootstrap_ci([(1.0, -x)]) == pytest.approx((-high, -low))  # mirrored
+    assert report.bootstrap_ci([(1.0, x + 10)]) == pytest.approx((low + 10, high + 10))  # shifted
+    rng = np.random.default_rng(2)  # coverage: 95% CIs of 300 samples of a known mean, misses on both sides
+    cis = [report.bootstrap_ci([(1.0, rng.normal(0.5, 1.0, 12))], 1000) for _ in range(300)]
+    misses = np.array([np.sign(np.clip(0.5, *ci) - 0.5) for ci in cis])  # +1: the CI lies above 0.5
+    assert 0.86 <= np.mean(misses == 0) <= 0.99 and np.sum(misses > 0) >= 2 and np.sum(misses < 0) >= 2
+    # stratified: two envs far apart, 4 and 8 pairs; each resample keeps 4 of one and 8 of the other
+    a, b = np.array([0.0, 0.1, -0.1, 0.05]), np.array([5.0, 5.2, 4.9, 5.1, 5.0, 4.8, 5.3, 5.05])
+    got = report.pooled_test({"A": a, "B": b})
+    expected = numpy_bootstrap([a, b], lambda c: np.concatenate(c).mean())
+    assert got["mean"] == pytest.approx(np.concatenate([a, b]).mean())
+    assert (got["n"], got["above"]) == (12, 10)
+    assert got["ci"] == pytest.approx(expected, abs=0.02)  # unstratified it is about [2.2, 4.5]
+    groups = report.bootstrap_ci([(1.0, b), (-1.0, a)])  # unpaired: difference of two means, each on its own
+    assert groups == pytest.approx(numpy_bootstrap([b, a], lambda c: c[0].mean() - c[1].mean()), abs=0.02)
+
+
+def test_auc_is_the_mean_training_return_over_every_iteration_that_has_one(tmp_path):
+    run = write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 1, 5.0, [1.0], [5.0])
+    (run / "progress.csv").write_text("global_step,episodic_return,std\n1000,,0.6\n2000,10.0,0.6\n3000,,0.6\n"
+                                      "4000,30.0,0.55\n5000,20.0,0.55\n6000,,0.55\n")
+    runs, _ = report.load_runs(str(tmp_path / "runs"))
+    assert runs[0]["auc"] == pytest.approx(20.0)  # (10 + 30 + 20) / 3: the empty rows left out, none else
+    assert report.std_steps(runs) == [3000]  # the iteration with std 0.55 starts at step 3000
+    assert report.area_under_curve([{"episodic_return": ""}]) is None
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    auc = row(lines, "Hopper-v4", "PPO", "## Learning curve: area under it (AUC, the mean training return "
+                                         "over the run)")
+    assert auc[6] == "20.0" and auc[7] == "n/a"  # no paper value for the AUC
+
+
+def constructed_study(root):
+    """Two envs x 6 seeds of PPO and PPO_MS: in training Hopper's PPO_MS is above its PPO partner in every
+    seed, Ant's about even; the noisy test lies far from the training return (PPO's: +1000 on Hopper, +400 on
+    Ant)."""
+    ppo = {"Hopper-v4": [1000.0, 1400.0, 800.0, 1200.0, 900.0, 1300.0],
+           "Ant-v4": [200.0, 260.0, 180.0, 240.0, 300.0, 220.0]}
+    gain = {"Hopper-v4": [300.0, 250.0, 450.0, 200.0, 150.0, 380.0],
+            "Ant-v4": [-35.0, 10.0, -8.0, 3.0, -6.0, -2.0]}
+    test_gain = {"Hopper-v4": [500.0, -120.0, 700.0, 310.0, -90.0, 260.0],
+                 "Ant-v4": [-60.0, 30.0, -90.0, -10.0, -80.0, 5.0]}
+    offset = {"Hopper-v4": 1000.0, "Ant-v4": 400.0}
+    for env in ppo:
+        for seed, (x, g, t) in enumerate(zip(ppo[env], gain[env], test_gain[env]), start=1):
+            write_fake_run(root, env, "ppo", seed, x, [1.0, x, 2.0], [x + offset[env]])
+            write_fake_run(root, env, "ppo_ms", seed, x + g, [1.0, x + g, 2.0], [x + offset[env] + t])
+    return ppo, gain, test_gain, offset
+
+
+def test_primary_tests_and_robustness_check_on_a_constructed_study(tmp_path):
+    from scipy import stats
+    ppo, gain, test_gain, offset = constructed_study(tmp_path / "runs")
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    random = report.RANDOM_RETURN
+    # d: the difference over PPO's mean minus random, for the score's own PPO mean (the noisy test's for it)
+    d = {"final": [np.array(gain[e]) / (np.mean(ppo[e]) - random[e]) for e in ppo],
+         "test": [np.array(test_gain[e]) / (np.mean(ppo[e]) + offset[e] - random[e]) for e in ppo]}
+    p = {s: sign_flip_by_enumeration(np.concatenate(x)) for s, x in d.items()}
+    low, high = sorted(p.values())  # Holm over the two primary tests, by hand
+    holm = {s: min(1.0, 2 * low) if v == low else max(min(1.0, 2 * low), high) for s, v in p.items()}
+    for score, name in (("final", "final average training return"), ("test", "noisy-test mean")):
+        cells = row(lines, name, "primary", PRIMARY)
+        pooled = np.concatenate(d[score])
+        mean, low, high = cell_interval(cells[4])
+        assert cells[3] == "12" and mean == pytest.approx(pooled.mean(), abs=0.005)
+        expected = numpy_bootstrap(d[score], lambda c: np.concatenate(c).mean())  # within each env
+        assert (low, high) == pytest.approx(expected, abs=0.02)
+        assert cells[5] == f"{np.sum(pooled > 0)} of 12" and cells[6] == report.fmt_p(p[score])
+        assert cells[7] == report.fmt_p(holm[score])
+        assert cells[8] == ("passes: PPO_MS higher" if holm[score] < 0.05 else "does not pass")
+        # the check: standardised differences (by the std of PPO's seeds), and Wilcoxon on d
+        gains = gain if score == "final" else test_gain
+        standard = np.concatenate([np.array(gains[e]) / np.std(ppo[e], ddof=1) for e in ppo])
+        check = row(lines, "sign-flip, standardised differences", name, ROBUSTNESS)
+        assert check[5] == report.fmt_p(sign_flip_by_enumeration(standard))
+        assert check[4].startswith(f"mean {standard.mean():+.2f} [")
+        wilcoxon = row(lines, "Wilcoxon signed-rank, d", name, ROBUSTNESS)
+        assert wilcoxon[5] == report.fmt_p(stats.wilcoxon(pooled).pvalue) and wilcoxon[3] == "12"
+    assert p["final"] < 0.05 <= holm["final"]  # p below 0.05 is not enough: the Holm-adjusted p decides
+    # the AUC, mean([1, x, 2]) in these runs: a secondary test, a family of its own (its p is its adjusted p)
+    auc = np.concatenate([np.array(gain[e]) / 3 / ((np.mean(ppo[e]) + 3) / 3 - random[e]) for e in ppo])
+    cells = row(lines, "learning curve's AUC", "secondary", PRIMARY)
+    assert cells[6] == cells[7] == report.fmt_p(sign_flip_by_enumeration(auc)) and float(cells[6]) < 0.05
+    assert cells[8] == "passes: PPO_MS higher"
+    hopper = row(lines, "Hopper-v4", "6", PAIRED_FINAL)  # per env: the env's units, Holm over the 2 rows
+    ant = row(lines, "Ant-v4", "6", PAIRED_FINAL)
+    p_env = [sign_flip_by_enumeration(gain[e]) for e in ("Ant-v4", "Hopper-v4")]
+    assert hopper[3] == f"{np.mean(ppo['Hopper-v4']):.1f}"
+    assert hopper[4].startswith(f"{np.mean(gain['Hopper-v4']):+.1f} [")
+    assert (ant[6], hopper[6]) == tuple(report.fmt_p(v) for v in p_env) and hopper[6] == "0.0312"  # 2 / 2^6
+    assert hopper[7] == report.fmt_p(2 * p_env[1]) and ant[7] == report.fmt_p(max(2 * p_env[1], p_env[0]))
+    assert ant[5] == "2 of 6" and hopper[5] == "6 of 6"
+
+
+def test_noisy_test_is_normalised_by_ppos_noisy_test_mean_against_a_numpy_bootstrap(tmp_path):
+    """10 seeds x 2 envs: the normalised aggregate's IQM and CI against a plain-numpy stratified bootstrap of
+    values normalised by PPO's own noisy-test mean (its training mean lies far from it)."""
+    rng = np.random.default_rng(11)
+    random = report.RANDOM_RETURN
+    scores = {}
+    for env, level in (("Hopper-v4", 1000.0), ("HalfCheetah-v4", 3000.0)):
+        for method, shift in (("ppo", 0.0), ("ppo_ms", 0.3)):
+            x = level * (1 + shift + rng.normal(0, 0.5, 10))
+            fake_group(tmp_path / "runs", env, method, x.tolist(), offset=-level / 2)  # noisy: x - level / 2
+            scores[env, method] = x - level / 2
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    normalised = [(scores[e, "ppo_ms"] - random[e]) / (np.mean(scores[e, "ppo"]) - random[e])
+                  for e in ("HalfCheetah-v4", "Hopper-v4")]
+    point, low, high = cell_interval(row(lines, "PPO_MS", "HalfCheetah-v4, Hopper-v4", AGGREGATE)[6])
+    assert point == pytest.approx(iqm(normalised), abs=0.005)
+    assert (low, high) == pytest.approx(numpy_bootstrap(normalised, iqm), abs=0.05)
+    assert not (low, high) == pytest.approx(numpy_bootstrap(normalised, iqm, size=0.5), abs=0.05)
+    d = [(scores[e, "ppo_ms"] - scores[e, "ppo"]) / (np.mean(scores[e, "ppo"]) - random[e])
+         for e in ("HalfCheetah-v4", "Hopper-v4")]
+    mean = cell_interval(row(lines, "noisy-test mean", "primary", PRIMARY)[4])[0]
+    assert mean == pytest.approx(np.concatenate(d).mean(), abs=0.005)
+
+
+def test_iqm_and_improvement_cis_against_a_numpy_stratified_bootstrap():
+    """rliable's CIs as report.py calls them, 10 seeds x 2 envs, within 0.05 of a plain-numpy stratified
+    bootstrap; the 50% interval of the same bootstrap is not."""
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(1.0, 0.6, (10, 2)), rng.normal(0.8, 0.6, (10, 2))
+    point, ci = report.iqm_ci(x)
+    columns = [x[:, 0], x[:, 1]]
+    assert point == pytest.approx(iqm(columns))
+    assert ci == pytest.approx(numpy_bootstrap(columns, iqm), abs=0.05)
+    assert not ci == pytest.approx(numpy_bootstrap(columns, iqm, size=0.5), abs=0.05)
+
+    def improvement(c):  # per env, P(X > Y) + P(X = Y) / 2 over all pairs of runs, averaged over the envs
+        return np.mean([np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None]))
+                        for a, b in ((c[0], c[2]), (c[1], c[3]))])
+    both = [x[:, 0], x[:, 1], y[:, 0], y[:, 1]]  # x and y resampled independently, env by env
+    point, ci = report.improvement(x, y)
+    assert point == pytest.approx(improvement(both))
+    assert ci == pytest.approx(numpy_bootstrap(both, improvement), abs=0.05)
+    assert not ci == pytest.approx(numpy_bootstrap(both, improvement, size=0.5), abs=0.05)
+    from rliable import metrics  # report.py's numpy versions of rliable's two metrics
+    assert report.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+    ties = np.round(x * 2) / 2, np.round(y * 2) / 2
+    assert report.probability_of_improvement(*ties) == pytest.approx(
+        metrics.probability_of_improvement(*ties))
+    for n in (3, 8, 10, 13):
+        assert report.interquartile_mean(x[:n]) == pytest.approx(metrics.aggregate_iqm(x[:n]))
+
+
+def test_dynamic_threshold_rows_are_unpaired(tmp_path):
+    """PPO_MS dynamic against PPO: exact Mann-Whitney per env, and pooled, a permutation of the method labels
+    within each env, against the exact permutation distribution written out."""
+    from scipy import stats
+    root = tmp_path / "runs"
+    values = {("Hopper-v4", "ppo"): [1000.0, 1004.0, 992.0, 998.0, 995.0],  # a small gap on a large scale
+              ("Hopper-v4", "ppo_ms_dynamic"): [1010.0, 1015.0, 1008.0, 1012.0, 1020.0],  # all above PPO's
+              ("Ant-v4", "ppo"): [50.0, 70.0, 40.0, 60.0, 55.0],
+              ("Ant-v4", "ppo_ms_dynamic"): [65.0, 45.0, 75.0, 52.0, 58.0]}
+    for (env, method), finals in values.items():
+        fake_group(root, env, method, finals, offset=10.0)
+    lines = report_of(root, tmp_path / "out")
+    assert row(lines, "Hopper-v4", "PPO_MS dynamic", TABLE2)[8] == "not pairs"
+    dynamic = [l for score in report.SCORES.values() for l in section(lines, PER_ENV.format(
+        "PPO_MS dynamic", "unpaired", score))] + section(lines, SECONDARY)
+    assert len(dynamic) > 20
+    assert not any("minus PPO of the same seed" in line or "pairs above" in line for line in dynamic)
+    # | env | seeds | PPO mean | difference of the means [95% CI] | p | Holm p | P, unpaired [95% CI] |
+    hopper, ant = (row(lines, env, "5 vs 5", DYNAMIC_TEST) for env in ("Hopper-v4", "Ant-v4"))
+    assert hopper[5] == report.fmt_p(2 / 252)  # of the C(10, 5) = 252 splits, 2 as extreme: all above, below
+    p_ant = stats.mannwhitneyu(values["Ant-v4", "ppo_ms_dynamic"], values["Ant-v4", "ppo"],
+                               method="exact").pvalue
+    assert ant[5] == report.fmt_p(p_ant) and hopper[6] == report.fmt_p(2 * 2 / 252)
+    gap = np.mean(values["Hopper-v4", "ppo_ms_dynamic"]) - np.mean(values["Hopper-v4", "ppo"])
+    assert hopper[4].startswith(f"{gap:+.1f} [") and hopper[7] == "1.00 [1.00, 1.00]"
+    # pooled: the mean over envs of the difference of normalised means; exact over all 252 x 252 relabellings
+    random = report.RANDOM_RETURN
+    tests = {e: np.array(values[e, "ppo_ms_dynamic"] + values[e, "ppo"]) + 10 for e in ("Ant-v4",
+                                                                                      "Hopper-v4")}
+    units = {e: np.mean(values[e, "ppo"]) + 10 - random[e] for e in tests}
+    splits = [np.isin(np.arange(10), c) for c in itertools.combinations(range(10), 5)]
+    diffs = {e: np.array([(x[s].mean() - x[~s].mean()) / units[e] for s in splits]) for e, x in tests.items()}
+    observed = np.mean([diffs[e][0] for e in tests])  # the first split is the true one
+    every = (diffs["Ant-v4"][:, None] + diffs["Hopper-v4"][None, :]) / 2
+    cells = row(lines, "noisy-test mean", "10 vs 10", SECONDARY)
+    assert cell_interval(cells[3])[0] == pytest.approx(observed, abs=0.005)
+    exact = np.mean(np.abs(every) >= abs(observed) - 1e-9)
+    assert 0.2 < exact < 0.8 and float(cells[4]) == pytest.approx(exact, abs=0.004)  # Ant's spread dominates
