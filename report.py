@@ -318,9 +318,8 @@ def pooled_test(strata):
     """The declared pooled test of {env: differences}: n, mean, bootstrap CI (seeds resampled within each
     env), sign-flip p, pairs above 0."""
     d = np.concatenate(list(strata.values()))
-    return {"n": len(d), "mean": float(d.mean()), "ci": bootstrap_ci([(len(x) / len(d), x) for x in
-                                                                       strata.values()]),
-            "p": sign_flip_p(d), "above": int(np.sum(d > 0))}
+    ci = bootstrap_ci([(len(x) / len(d), x) for x in strata.values()])
+    return {"n": len(d), "mean": float(d.mean()), "ci": ci, "p": sign_flip_p(d), "above": int(np.sum(d > 0))}
 
 
 def outcome(p_adjusted, mean, name):
@@ -621,14 +620,15 @@ def per_env_table(groups, name, preset, score):
     if not rows:
         return []
     if paired:
-        lines = [f"{what} minus {base} of the same seed, in the env's units. p: two-sided sign-flip test "
-                 f"(exact up to {EXACT_MAX_PAIRS} pairs); Holm over this table's rows. Descriptive.", "",
+        lines = [f"{what} minus {base} of the same seed, in the env's units; CI: bootstrap over the pairs "
+                 f"({MIN_SEEDS}+ pairs). p: two-sided sign-flip test (exact up to {EXACT_MAX_PAIRS} pairs); "
+                 "Holm over this table's rows. Descriptive.", "",
                  *header("env", "pairs", f"{base} mean", "mean difference [95% CI]", "pairs above 0", "p",
                          "Holm p", f"P({what} > {base}), unpaired [95% CI]")]
     else:
         lines = [f"Not pairs (they share only the first iteration): {what}'s mean minus {base}'s, in the "
-                 "env's units, each group resampled on its own. p: two-sided exact Mann-Whitney; Holm over "
-                 "this table's rows. Descriptive.", "",
+                 f"env's units; CI: each group resampled on its own ({MIN_SEEDS}+ seeds each). p: two-sided "
+                 "exact Mann-Whitney; Holm over this table's rows. Descriptive.", "",
                  *header("env", "seeds", f"{base} mean", "difference of the means [95% CI]", "p", "Holm p",
                          f"P({what} > {base}), unpaired [95% CI]")]
     for (key, cells, p), p_holm in zip(rows, holm([p for *_, p in rows])):
