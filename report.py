@@ -46,7 +46,9 @@ UNPAIRED = ("ppo_ms_dynamic",)  # their runs share only the first iteration with
 # The declared tests (README): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS pairs, else
 # PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from default_rng(TEST_SEED)
 EXACT_MAX_PAIRS, PERMUTATIONS, TEST_RESAMPLES, TEST_SEED, ALPHA, TIE = 16, 100_000, 10_000, 0, 0.05, 1e-9
-README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
+def markers(block="results"):
+    """The README lines that enclose a generated block: one block per study (results, results-5m, ...)."""
+    return f"<!-- {block}:begin -->", f"<!-- {block}:end -->"
 # progress.csv's training columns: a PPO_MS run shares them with the PPO run of its seed until MS activates
 SHARED_COLUMNS = ("global_step", "episodic_return", "std", "learning_rate", "policy_loss", "value_loss",
                   "entropy", "approx_kl", "agent_clip_fraction")
@@ -975,14 +977,15 @@ def readme_block(parts, results_md):
     return lines + [f"Every table and figure: `{results_md}`."]
 
 
-def replace_between_markers(path, block):
+def replace_between_markers(path, block, name="results"):
     """The text of the README at path with the lines between its two marker lines replaced by block."""
     with open(path) as f:
         lines = f.read().splitlines(keepends=True)
-    begin = [k for k, line in enumerate(lines) if line.strip() == README_BEGIN]
-    end = [k for k, line in enumerate(lines) if line.strip() == README_END]
+    first, last = markers(name)
+    begin = [k for k, line in enumerate(lines) if line.strip() == first]
+    end = [k for k, line in enumerate(lines) if line.strip() == last]
     if len(begin) != 1 or len(end) != 1 or end[0] < begin[0]:
-        raise ReportError(f"{path} needs one line {README_BEGIN} and, below it, one line {README_END}")
+        raise ReportError(f"{path} needs one line {first} and, below it, one line {last}")
     return "".join(lines[:begin[0] + 1] + [line + "\n" for line in block] + lines[end[0]:])
 
 
@@ -1064,16 +1067,17 @@ def filmstrip_command(argv):
 
 
 def report(runs_dir, out_dir, expect=(), readme=None, allow_mixed_versions=False, figures=True,
-           primary="ppo_ms"):
+           primary="ppo_ms", block="results"):
     """One study's report: the runs folder's results.md (and figures) into out_dir, and with readme, the
-    README's results block. primary: the exp name whose pairs with PPO make the primary tests."""
+    README's block between the markers named block. primary: the exp name whose pairs with PPO make the
+    primary tests."""
     runs, unfinished = load_runs(runs_dir)
     versions = code_versions(runs)
     if len(versions) > 1 and not allow_mixed_versions:
         raise ReportError(f"runs of {len(versions)} versions of ppo_ms.py (sha256 {', '.join(versions)}); "
                           "aggregate them anyway with --allow-mixed-versions")
     if readme:
-        replace_between_markers(readme, [])  # refuse before writing anything
+        replace_between_markers(readme, [], block)  # refuse before writing anything
     for name, why, log in not_finished(runs, unfinished):
         print(f"report.py: unfinished run {name} ({why}), log: {log}", file=sys.stderr)
     print("\n".join(version_lines(runs)))
@@ -1081,7 +1085,7 @@ def report(runs_dir, out_dir, expect=(), readme=None, allow_mixed_versions=False
     if readme:
         results_md = os.path.relpath(os.path.join(out_dir, "results.md"),
                                      os.path.dirname(os.path.abspath(readme)))
-        text = replace_between_markers(readme, readme_block(parts, results_md))
+        text = replace_between_markers(readme, readme_block(parts, results_md), block)
         with open(readme, "w") as f:
             f.write(text)
     return lines
@@ -1100,10 +1104,13 @@ def report_command(argv):
     parser.add_argument("--primary", default="ppo_ms", metavar="EXP_NAME",
                         help="the variant whose pairs with PPO make the primary tests (default ppo_ms)")
     parser.add_argument("--no-figures", action="store_true", help="write results.md only")
+    parser.add_argument("--readme-block", default="results", metavar="NAME",
+                        help="with --readme: the block between <!-- NAME:begin --> and <!-- NAME:end -->")
     a = parser.parse_args(argv)
     if not all(e.split("=")[-1].isdigit() for e in a.expect_seeds):
         raise ReportError(f"--expect-seeds takes N or METHOD=N, not {' '.join(a.expect_seeds)}")
-    report(a.runs, a.out, a.expect_seeds, a.readme, a.allow_mixed_versions, not a.no_figures, a.primary)
+    report(a.runs, a.out, a.expect_seeds, a.readme, a.allow_mixed_versions, not a.no_figures, a.primary,
+           a.readme_block)
 
 
 def main(argv=None):

@@ -417,6 +417,12 @@ def test_readme_block_is_replaced_between_the_markers_only(tmp_path):
     assert "| Hopper-v4 | 2 | 1.5 | +2.0 (n < 5) | 2 of 2 |" in block and "Table 2" not in block
     assert "Code: ppo_ms.py sha256 c0de" in block and "Table 4" not in block and "`out/results.md`" in block
     assert run_report(*flags).returncode == 0 and readme.read_text() == text  # the same runs, the same block
+    # a second study's block: only its own markers' lines change
+    second = "<!-- results-5m:begin -->\nold 5m\n<!-- results-5m:end -->\n"
+    readme.write_text(text + second)
+    assert run_report(*flags, "--readme-block", "results-5m").returncode == 0
+    both = readme.read_text()
+    assert both.startswith(text) and "old 5m" not in both and both.count("Code: ppo_ms.py sha256 c0de") == 2
     readme.write_text("# Title\nno markers\n")
     refused = run_report(*flags)
     assert refused.returncode == 2 and "results:begin" in refused.stderr
