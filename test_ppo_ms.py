@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import ppo_ms
@@ -24,6 +24,10 @@ from ppo_ms import (STD_PRESETS, Agent, Args, MSDataset, RunState, behavior_logp
                     prepare_batch, ratio_stats, std_schedule, threshold_ms, update)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # gymnasium: "v4 is out of date"
+# The same examples on every machine, and no stored failure replayed on one machine only; loaded before
+# the @settings below, which inherit it
+settings.register_profile("ppo_ms", derandomize=True, database=None)
+settings.load_profile("ppo_ms")
 HERE = os.path.dirname(os.path.abspath(__file__))
 # A few iterations of 2 envs x 64 steps: seconds per run, episodes spanning rollouts
 TINY = dict(env_id="Hopper-v4", num_envs=2, num_steps=64, num_minibatches=4, update_epochs=2,
@@ -69,22 +73,25 @@ def test_p_one_is_ppo_bit_for_bit(tmp_path, mode):
 @settings(max_examples=50, deadline=None)
 @given(obs_dim=st.integers(1, 12), act_dim=st.integers(1, 6), batch=st.integers(1, 32),
        std=st.floats(0.01, 1.0), p=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+@example(obs_dim=12, act_dim=6, batch=32, std=0.05, p=0.37, seed=89)  # float32: |ratio - 1| = 2.4e-4
 def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed):
+    """In float64: log-probs reach -4000 at std 0.05, where float32's spacing is 2.4e-4."""
     gen = torch.Generator().manual_seed(seed)
-    actor = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen)
-    ms = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen)
+    actor = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen).double()
+    ms = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen).double()
     ms.load_state_dict(actor.state_dict())
-    states = torch.randn(batch, obs_dim, generator=gen)
-    actions = torch.randn(batch, act_dim, generator=gen)
+    states = torch.randn(batch, obs_dim, generator=gen, dtype=torch.float64)
+    actions = torch.randn(batch, act_dim, generator=gen, dtype=torch.float64)
     use_agent = torch.rand(batch, generator=gen) < p
     with torch.no_grad():
         agent_mean, ms_mean = actor(states), ms(states)
         agent_lp = gaussian_logprob(actions, agent_mean, std)
         for mode in ("mixture", "selected"):
             blp = behavior_logprob(actions, agent_mean, ms_mean, std, p, use_agent, mode)
-            torch.testing.assert_close(blp, agent_lp, rtol=1e-5, atol=1e-4)
-            _, log_ratio = clipped_policy_loss(agent_lp, blp, torch.randn(batch, generator=gen), 0.2)
-            torch.testing.assert_close(log_ratio.exp(), torch.ones(batch), rtol=0, atol=1e-4)
+            torch.testing.assert_close(blp, agent_lp, rtol=1e-12, atol=1e-9)
+            advantages = torch.randn(batch, generator=gen, dtype=torch.float64)
+            _, log_ratio = clipped_policy_loss(agent_lp, blp, advantages, 0.2)
+            torch.testing.assert_close(log_ratio.exp(), torch.ones(batch, dtype=torch.float64), rtol=0, atol=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
