@@ -449,13 +449,14 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     progress = tmp_path / "stopped" / "progress.csv"
-    deadline = time.time() + 120
+    deadline = time.time() + 900  # a hang guard only: the signal waits for the rows, however slow the machine
     try:  # a failed test must not leave a 2M-step training behind
-        progress_rows = lambda: len(progress.read_text().splitlines()) if progress.exists() else 0  # noqa: E731
-        while time.time() < deadline and progress_rows() < 3:
+        progress_rows = lambda: len(progress.read_text().splitlines()) - 1 if progress.exists() else 0  # noqa: E731
+        while progress_rows() < 2 and proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)
+        assert proc.poll() is None and progress_rows() >= 2, "the run ended or wrote no two progress rows"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=600)
     finally:
         proc.kill()
     assert proc.returncode == 130, err
@@ -465,6 +466,24 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     rows = load_progress(tmp_path / "stopped")
     assert len(rows) >= 2 and int(rows[-1]["global_step"]) <= summary["global_step"]
     assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path / "stopped"))
+
+
+def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monkeypatch):
+    """SIGTERM raises KeyboardInterrupt while train() runs; any other exception leaves the caller's handler."""
+    inside = []
+
+    def broken_update(*a):
+        inside.append(signal.getsignal(signal.SIGTERM))
+        raise RuntimeError("a bug inside the loop")
+    monkeypatch.setattr(ppo_ms, "update", broken_update)
+    own = lambda signum, frame: None  # noqa: E731
+    previous = signal.signal(signal.SIGTERM, own)
+    try:
+        with pytest.raises(RuntimeError, match="inside the loop"):
+            ppo_ms.train(tiny_args(tmp_path, ms=False))
+        assert inside == [signal.default_int_handler] and signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 # ----------------------------------------------------------------------------- Alg. 1, step by step, in the trainer's phases
@@ -830,10 +849,10 @@ def test_eval_episodes_zero_means_no_test(tmp_path):
     assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
 
 
-def test_capture_video_records_the_scored_episode(tmp_path, capsys):
+def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch):
     import imageio_ffmpeg
     ppo_ms.train(tiny_args(tmp_path, ms=False))
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # and main()'s setdefault stays here
     ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "2",
                  "--capture-video", "--video-episodes", "1", "--eval-noise", "none"])
     out = capsys.readouterr().out
@@ -845,7 +864,18 @@ def test_capture_video_records_the_scored_episode(tmp_path, capsys):
     assert f"episode-0.mp4: return {float(rows[0]['return']):.2f}" in out
 
 
+def x_rendering_works():
+    """Whether gymnasium renders with MUJOCO_GL=glx here (never without a DISPLAY, so no probe then)."""
+    if not os.environ.get("DISPLAY"):
+        return False
+    probe = "import gymnasium as g; e = g.make('Hopper-v4', render_mode='rgb_array'); e.reset(); e.render()"
+    env = {**os.environ, "MUJOCO_GL": "glx"}
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, env=env, timeout=120).returncode == 0
+
+
 def test_capture_video_without_a_gl_backend_is_one_error_line(tmp_path):
+    if x_rendering_works():
+        pytest.skip("X rendering works here: MUJOCO_GL=glx is a GL backend on this machine")
     ppo_ms.train(tiny_args(tmp_path, ms=False))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}  # mujoco loads it; gymnasium renders none
     r = subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), "--eval-only", "--checkpoint",
