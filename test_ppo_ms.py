@@ -6,6 +6,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -36,6 +37,22 @@ TINY = dict(env_id="Hopper-v4", num_envs=2, num_steps=64, num_minibatches=4, upd
 
 def tiny_args(tmp_path, **kw):
     return Args(**{**TINY, "output_dir": str(tmp_path), "run_name": "run", **kw})
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory):
+    """One tiny Hopper run with MS on, shared by the tests that only need a trained agent (read-only)."""
+    out = tmp_path_factory.mktemp("trained")
+    ppo_ms.train(tiny_args(out, ms_threshold=-1e9))
+    return out / "run"
+
+
+@pytest.fixture
+def checkpoint(trained_run, tmp_path):
+    """The shared run's agent.pt copied to tmp_path/run/agent.pt, so that a test may write beside it."""
+    (tmp_path / "run").mkdir()
+    shutil.copy(trained_run / "agent.pt", tmp_path / "run" / "agent.pt")
+    return tmp_path / "run" / "agent.pt"
 
 
 def load_progress(run_dir):
@@ -389,9 +406,8 @@ def test_mixed_noise_uses_both_types_equally():
     assert abs(additive - n / 2) <= 4.5 * math.sqrt(n / 4)
 
 
-def test_saved_agent_acts_identically_and_normaliser_is_frozen(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
-    agent, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+def test_saved_agent_acts_identically_and_normaliser_is_frozen(checkpoint):
+    agent, ckpt = ppo_ms.load_agent(str(checkpoint))
     fresh = ppo_ms.Agent(11, 3)
     fresh.load_state_dict(ckpt["agent"])
     assert agent.obs_norm.count > 1  # statistics were saved
@@ -405,9 +421,8 @@ def test_saved_agent_acts_identically_and_normaliser_is_frozen(tmp_path):
     assert ppo_ms.evaluate(agent, "Hopper-v4", 5, "mixed", 0) == (returns, lengths)
 
 
-def test_eval_only_writes_both_files(tmp_path, capsys):
-    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
-    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "7",
+def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "7",
                  "--output-dir", str(tmp_path), "--run-name", "evaluated"])
     assert "median" in capsys.readouterr().out
     stats = json.loads((tmp_path / "evaluated" / "eval.json").read_text())
@@ -419,17 +434,15 @@ def test_eval_only_writes_both_files(tmp_path, capsys):
     assert stats["median"] == pytest.approx(np.median(returns))
     assert stats["max"] == returns.max() and stats["min"] == returns.min()
     # beside the checkpoint when no run name is given
-    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "2",
-                 "--eval-noise", "none"])
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2", "--eval-noise", "none"])
     assert json.loads((tmp_path / "run" / "eval.json").read_text())["noise"] == "none"
 
 
-def test_bad_checkpoints(tmp_path, capsys):
+def test_bad_checkpoints(tmp_path, capsys, checkpoint):
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"not a checkpoint")
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
     for flags, words in ((["--checkpoint", str(bad)], "cannot load"),
-                         (["--checkpoint", str(tmp_path / "run" / "agent.pt"), "--env-id", "HalfCheetah-v4"], "sizes")):
+                         (["--checkpoint", str(checkpoint), "--env-id", "HalfCheetah-v4"], "sizes")):
         with pytest.raises(SystemExit) as exit_info:
             ppo_ms.main(["--eval-only", *flags])
         assert exit_info.value.code == 2
@@ -757,9 +770,8 @@ def test_eq_4_5_penalty_on_a_constructed_batch():
     assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4) and gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
 
 
-def test_penalty_columns_in_progress(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
-    rows = load_progress(tmp_path / "run")
+def test_penalty_columns_in_progress(trained_run):
+    rows = load_progress(trained_run)
     for row in rows:  # L^E holds std^2 per dimension plus the gap; the gap is std-free
         assert float(row["penalty"]) > 0.5 * float(row["std"]) ** 2 > float(row["penalty_mean_gap"]) >= 0
 
@@ -774,9 +786,8 @@ class RecordingEnv(gym.Wrapper):
 
 
 @pytest.mark.parametrize("noise", ["none", "add", "mul"])
-def test_sec_7_the_test_acts_with_the_agents_mean_action(tmp_path, monkeypatch, noise):
-    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
-    agent, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+def test_sec_7_the_test_acts_with_the_agents_mean_action(monkeypatch, noise, checkpoint):
+    agent, ckpt = ppo_ms.load_agent(str(checkpoint))
     assert "ms" in ckpt  # MS was saved, and the test does not use it
     make = gym.make
     monkeypatch.setattr(ppo_ms.gym, "make", lambda *a, **k: RecordingEnv(make(*a, **k)))
@@ -849,11 +860,10 @@ def test_eval_episodes_zero_means_no_test(tmp_path):
     assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
 
 
-def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch):
+def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch, checkpoint):
     import imageio_ffmpeg
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # and main()'s setdefault stays here
-    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "2",
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
                  "--capture-video", "--video-episodes", "1", "--eval-noise", "none"])
     out = capsys.readouterr().out
     video = tmp_path / "run" / "videos" / "episode-0.mp4"
@@ -873,27 +883,25 @@ def x_rendering_works():
     return subprocess.run([sys.executable, "-c", probe], capture_output=True, env=env, timeout=120).returncode == 0
 
 
-def test_capture_video_without_a_gl_backend_is_one_error_line(tmp_path):
+def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
     if x_rendering_works():
         pytest.skip("X rendering works here: MUJOCO_GL=glx is a GL backend on this machine")
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}  # mujoco loads it; gymnasium renders none
     r = subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), "--eval-only", "--checkpoint",
-                        str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "1", "--capture-video"],
+                        str(checkpoint), "--eval-episodes", "1", "--capture-video"],
                        capture_output=True, text=True, timeout=120, env=env, cwd=HERE)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
 
 
-def test_readme_act_example_runs_as_written(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
+def test_readme_act_example_runs_as_written(checkpoint):
     with open(os.path.join(HERE, "README.md")) as f:
         readme = f.read()
     code = readme.split("<!-- act example -->")[1].split("```python")[1].split("```")[0]
     assert "load_agent" in code and "agent.act(" in code
     path = code.split('load_agent("')[1].split('"')[0]
     namespace = {}
-    exec(code.replace(path, str(tmp_path / "run" / "agent.pt")), namespace)
+    exec(code.replace(path, str(checkpoint)), namespace)
     assert namespace["steps"] > 0
 
 
