@@ -2,6 +2,7 @@
 checked inside the trainer's own phases, the files a run writes, bad input, noisy testing, videos
 and interruption. `pytest` runs them (and test_report.py) in about a minute and a half."""
 import csv
+import dataclasses
 import hashlib
 import json
 import math
@@ -375,6 +376,40 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
     assert not os.listdir(tmp_path)  # nothing was started
 
 
+# Each checked flag's interval, written out here rather than read from ppo_ms.INTERVALS
+CHECKED_INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
+                     **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
+                     **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                                      "ms_dataset_size", "torch_threads", "video_episodes", "learning_rate",
+                                      "clip_coef", "max_grad_norm", "target_kl"], "(0, inf)")}
+
+
+def test_check_args_at_both_ends_of_every_interval():
+    """`[`/`]` accept their end, `(`/`)` refuse it; one step beyond is refused and one step inside accepted."""
+    assert set(CHECKED_INTERVALS) == set(ppo_ms.INTERVALS)
+    base = dict(total_timesteps=1, num_steps=1, num_minibatches=1)  # 1 is inside every interval of these
+    int_flags = {f.name for f in dataclasses.fields(Args) if f.type is int}
+    wrong = []
+    for name, interval in CHECKED_INTERVALS.items():
+        low, high = (float(x) for x in interval[1:-1].split(","))
+        for end, closed, inward in ((low, interval[0] == "[", math.inf), (high, interval[-1] == "]", -math.inf)):
+            if math.isinf(end):
+                continue
+            step = (lambda x, to: int(x + math.copysign(1, to))) if name in int_flags else np.nextafter
+            outward = -inward
+            for value, ok in ((end, closed), (step(end, outward), False), (step(end, inward), True)):
+                value = int(value) if name in int_flags else float(value)
+                try:
+                    ppo_ms.check_args(Args(**{**base, name: value}))
+                    accepted = True
+                except ppo_ms.UsageError as e:
+                    accepted = False
+                    assert f"--{name.replace('_', '-')} must lie in {interval}" in str(e), str(e)
+                if accepted != ok:
+                    wrong.append(f"--{name} {value!r} {'accepted' if accepted else 'refused'}")
+    assert not wrong, wrong
+
+
 def test_bad_input_through_the_cli(tmp_path):
     r = run_cli("--env-id", "CartPole-v1", "--output-dir", str(tmp_path))
     assert r.returncode == 2 and "Traceback" not in r.stderr
@@ -624,19 +659,34 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
     assert r.dones[n - 1, 0] and not r.dones[:n - 1, 0].all()
 
 
+class RewardRecorder(gym.Wrapper):
+    """Keeps every raw reward the env pays, in order."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.rewards = []
+
+    def step(self, action):
+        obs, reward, *rest = self.env.step(action)
+        self.rewards.append(float(reward))
+        return obs, reward, *rest
+
+
 @pytest.fixture(scope="module")
 def pendulum_rollout():
     """InvertedPendulum with a 7-step time limit: episodes end both by falling and by the limit."""
     envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7, num_steps=96)
+    envs = [RewardRecorder(env) for env in envs]
     scaler = ppo_ms.RewardScaler(3, args.gamma)
     r = collect_rollout(envs, agent, None, None, scaler, run, 0.8, args, torch.Generator())
     truncated = r.dones & ~r.terminations
     assert r.terminations.sum() >= 3 and truncated.sum() >= 3
-    return agent, r, args, scaler
+    raw_rewards = np.array([env.rewards for env in envs]).T  # [T, N], as the rollout's
+    return agent, r, args, scaler, raw_rewards
 
 
 def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
-    agent, r, args, _ = pendulum_rollout
+    agent, r, args, _, _ = pendulum_rollout
     b = prepare_batch(agent, None, r, 0.8, args)
     value = lambda o: agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
     adv, ret = b["advantages"].numpy().reshape(r.rewards.shape), b["returns"].numpy().reshape(r.rewards.shape)
@@ -668,14 +718,32 @@ def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
 
 
 def test_reward_scaling_restarts_at_every_episode_end(pendulum_rollout):
-    _, r, args, scaler = pendulum_rollout
+    _, r, args, scaler, raw = pendulum_rollout
+    assert raw.shape == r.rewards.shape and np.all(raw == 1.0)  # InvertedPendulum pays 1 per step
     ret = np.zeros(r.rewards.shape[1])
-    for done in r.dones:  # InvertedPendulum pays 1 per step
+    for done in r.dones:
         ret = ret * args.gamma + 1.0
         ret[done] = 0.0
     np.testing.assert_allclose(scaler.ret, ret)
-    # and each scaled reward is 1 / sqrt(var) of those discounted returns so far, clipped
-    assert np.all(r.rewards > 0) and np.all(r.rewards <= 10.0)
+
+
+def test_each_scaled_reward_is_the_reward_over_the_running_std_of_the_returns(pendulum_rollout):
+    """Detail 10, recomputed with numpy: reward / sqrt(var of every discounted return so far + 1e-8),
+    clipped to +-10, the return restarting after each episode end."""
+    _, r, args, _, raw = pendulum_rollout
+    # RewardScaler starts from a prior of count 1e-4, mean 0 and variance 1: two pseudo-returns -1 and 1
+    seen, weights, ret = [np.array([-1.0, 1.0])], [np.full(2, 0.5e-4)], np.zeros(raw.shape[1])
+    expected = np.zeros_like(raw)
+    for t in range(len(raw)):
+        ret = ret * args.gamma + raw[t]
+        seen.append(ret)
+        weights.append(np.ones(len(ret)))
+        x, w = np.concatenate(seen), np.concatenate(weights)
+        var = np.average((x - np.average(x, weights=w)) ** 2, weights=w)
+        expected[t] = np.clip(raw[t] / np.sqrt(var + 1e-8), -10.0, 10.0)
+        ret = np.where(r.dones[t], 0.0, ret)
+    np.testing.assert_allclose(r.rewards, expected, rtol=1e-9)
+    assert (expected == 10.0).any() and (expected < 1.0).any()  # the clip binds early; later it does not
 
 
 def test_obs_normaliser_updates_once_per_iteration_after_the_update(tmp_path, monkeypatch):
@@ -828,19 +896,44 @@ def test_noise_is_uniform_over_its_whole_range():
 
 
 # ----------------------------------------------------------------------------- speed code against its reference
-@settings(max_examples=20, deadline=None)
-@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6))
-def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed):
+@settings(max_examples=30, deadline=None)
+@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6), norm_obs=st.booleans())
+def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed, norm_obs):
     gen = torch.Generator().manual_seed(seed)
-    agent = Agent(obs_dim, act_dim)
-    agent.obs_norm.update(torch.randn(50, obs_dim, generator=gen) * 3 + 1)
+    agent = Agent(obs_dim, act_dim, norm_obs)
+    agent.obs_norm.update(torch.randn(50, obs_dim, generator=gen) * 3 + 1)  # train() updates it even when off
     with torch.no_grad():
         for p in agent.actor_mean.parameters():
             p.add_(torch.randn(p.shape, generator=gen) * 0.1)  # as training moves them
     states = (torch.randn(32, obs_dim, generator=gen) * 4).numpy()
+    states = np.concatenate([states, 100 * states])  # x100: iteration 1's HalfCheetah, where the +-10 clip binds
     with torch.no_grad():
         reference = agent.mean_action(torch.from_numpy(states)).numpy()
-    np.testing.assert_allclose(ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)(states), reference, atol=1e-6)
+    if norm_obs:
+        scaled = (states - agent.obs_norm.mean.numpy()) / np.sqrt(agent.obs_norm.var.numpy() + 1e-8)
+        assert np.abs(scaled).max() > 10.0
+    np.testing.assert_allclose(ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)(states), reference, atol=1e-5)
+
+
+def test_obs_normaliser_moments_equal_numpy_over_all_batches():
+    """Detail 3's running statistics against numpy's over the concatenated batches (the merge is exact)."""
+    rng = np.random.default_rng(4)
+    norm = ppo_ms.ObsNormalizer(3)
+    spec = ((0.0, 1.0, 1), (6.0, 0.5, 7), (-4.0, 2.0, 64), (3.0, 1.0, 200), (-8.0, 1.0, 3))  # mean, std, size
+    batches = [rng.normal(m * np.array([1.0, -1.0, 0.5]), std, (n, 3)) for m, std, n in spec]
+    for batch in batches:
+        norm.update(torch.as_tensor(batch, dtype=torch.float32))
+    # its prior, count 1e-4, mean 0 and variance 1, as two pseudo-observations -1 and 1 of weight 0.5e-4
+    x = np.concatenate([np.full((1, 3), -1.0), np.ones((1, 3)), *(b.astype(np.float32) for b in batches)])
+    w = np.concatenate([np.full(2, 0.5e-4), np.ones(len(x) - 2)])
+    mean = np.average(x, axis=0, weights=w)
+    var = np.average((x - mean) ** 2, axis=0, weights=w)
+    assert norm.count.item() == pytest.approx(w.sum(), rel=1e-6)
+    np.testing.assert_allclose(norm.mean.numpy(), mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(norm.var.numpy(), var, rtol=1e-5)
+    # the batches' means differ by several stds: the spread between them is most of the variance
+    within = np.average([b.var(0) for b in batches], axis=0, weights=[len(b) for b in batches])
+    assert np.all(var > 2 * within)
 
 
 def test_numpy_policy_refuses_other_architectures():
