@@ -1,6 +1,7 @@
 """Tests of ppo_ms.py: the paper's invariants (hypothesis where inputs vary), each step of Alg. 1
 checked inside the trainer's own phases, the files a run writes, bad input, noisy testing, videos
 and interruption. `pytest` runs them (and test_report.py) in about a minute and a half."""
+import copy
 import csv
 import dataclasses
 import hashlib
@@ -657,6 +658,155 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
     np.testing.assert_array_equal(states, r.obs[:n, 0])
     np.testing.assert_array_equal(actions, np.clip(r.actions[:n, 0], -1.0, 1.0))
     assert r.dones[n - 1, 0] and not r.dones[:n - 1, 0].all()
+
+
+# ----------------------------------------------------------------------------- learning: what update() does
+@pytest.fixture(scope="module")
+def learning_rollout():
+    """One Hopper rollout of a fresh agent at std 0.5; each learning test updates its own copy of the agent."""
+    envs, agent, _, run, args = phase_setup(num_steps=256)
+    r = collect_rollout(envs, agent, None, None, None, run, 0.5, args, torch.Generator())
+    return agent, r, args
+
+
+class RecordingAdam(torch.optim.Adam):
+    """Adam that records, before each step, the gradient norm of each part (a list of parameters) it holds."""
+
+    def __init__(self, *parts, lr):
+        self.parts, self.grad_norms = [list(part) for part in parts], []
+        super().__init__([p for part in self.parts for p in part], lr=lr, eps=1e-5)
+
+    def step(self, closure=None):
+        self.grad_norms.append([torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in part])).item()
+                                for part in self.parts])
+        return super().step(closure)
+
+
+def one_update(learning_rollout, edit=lambda b: None, **kw):
+    """(agent, batch, stats, optimizer) after one update() of a copy of the agent on the fixed batch,
+    edited by edit(batch) first; kw changes the Args."""
+    agent, r, args = learning_rollout
+    agent, args = copy.deepcopy(agent), dataclasses.replace(args, **kw)
+    b = prepare_batch(agent, None, r, 0.5, args)
+    edit(b)
+    optimizer = RecordingAdam(agent.parameters(), lr=args.learning_rate)
+    torch.manual_seed(0)  # the minibatches' order
+    stats = update(agent, None, optimizer, b, None, 0.5, args, None)
+    return agent, b, stats, optimizer
+
+
+def test_one_update_lowers_both_losses_and_moves_the_log_probs_with_the_advantages(learning_rollout):
+    """Advantage +1 where an action's first dimension lies above the actor's mean, -1 below: the update
+    must raise the log-prob of the first group, lower the other's, lower the clipped surrogate (Eq. 4.4)
+    and the value loss (Eq. 3.5) on this batch."""
+    agent0, _, _ = learning_rollout
+
+    def edit(b):
+        with torch.no_grad():
+            above = b["actions"][:, 0] > agent0.actor_mean(b["nobs"])[:, 0]
+        b["advantages"] = torch.where(above, 1.0, -1.0)
+    agent, b, _, _ = one_update(learning_rollout, edit)
+    advantages = (b["advantages"] - b["advantages"].mean()) / b["advantages"].std()
+
+    def losses(net):
+        with torch.no_grad():
+            logprob = gaussian_logprob(b["actions"], net.actor_mean(b["nobs"]), 0.5)
+            pg_loss, _ = clipped_policy_loss(logprob, b["behavior_lp"], advantages, 0.2)
+            v_loss = ppo_ms.value_loss(net.critic(b["nobs"]).view(-1), b["values"], b["returns"], 0.2, False)
+        return logprob, pg_loss.item(), v_loss.item()
+    logprob_before, pg_before, v_before = losses(agent0)
+    logprob_after, pg_after, v_after = losses(agent)
+    assert pg_before == pytest.approx(0.0, abs=1e-4)  # ratio 1 on the batch it was drawn from
+    assert pg_after < pg_before - 0.05 and v_after < 0.97 * v_before, (pg_after, v_before, v_after)
+    moved, positive = logprob_after - logprob_before, b["advantages"] > 0
+    assert moved[positive].mean() > 0.05 and moved[~positive].mean() < -0.05
+    assert (moved[positive] > 0).float().mean() > 0.7 and (moved[~positive] < 0).float().mean() > 0.7
+
+
+def test_the_critic_learns_the_returns_not_the_advantages(learning_rollout):
+    """Returns 1 above the old values and advantages 1 below them: the values must rise."""
+    def edit(b):
+        b["returns"], b["advantages"] = b["values"] + 1.0, b["values"] - 1.0
+    agent0 = learning_rollout[0]
+    agent, b, _, _ = one_update(learning_rollout, edit)
+    with torch.no_grad():
+        moved = agent.critic(b["nobs"]).view(-1) - agent0.critic(b["nobs"]).view(-1)
+    assert moved.mean() > 0.2 and (moved > 0).all(), (moved.mean(), moved.min())
+
+
+def test_target_kl_stops_the_epochs():
+    """update_epochs 5 x 4 minibatches: a target_kl below the first epoch's KL stops after it."""
+    envs, agent, _, run, args = phase_setup(num_steps=256, update_epochs=5)
+    r = collect_rollout(envs, agent, None, None, None, run, 0.5, args, torch.Generator())
+    for target_kl, steps in ((None, 20), (1e9, 20), (1e-12, 4)):
+        _, _, stats, optimizer = one_update((agent, r, args), target_kl=target_kl)
+        assert len(optimizer.grad_norms) == steps, target_kl
+        assert stats["approx_kl"] > 1e-12
+        if target_kl == 1e-12:
+            assert stats["approx_kl"] > target_kl
+
+
+def test_penalty_coef_pulls_the_actor_towards_the_behaviour_actions():
+    """Eq. 4.5 in the loss: 70% of the actions drawn by an MS far from the actor (mean 0.5); the actor's
+    mean ends nearer the batch's actions with --penalty-coef 2 than with 0."""
+    envs, agent, ms, run, args = phase_setup(num_steps=256, ms_value=0.5, ms_p=0.3)
+    std = 0.1
+    r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(1))
+    distance = {}
+    for coef in (0.0, 2.0):
+        net, coef_args = copy.deepcopy(agent), dataclasses.replace(args, penalty_coef=coef)
+        b = prepare_batch(net, ms, r, std, coef_args)
+        torch.manual_seed(0)
+        optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate, eps=1e-5)
+        distance[coef] = update(net, None, optimizer, b, None, std, coef_args, None)["penalty"]
+    assert distance[2.0] < 0.95 * distance[0.0], distance
+
+
+def test_gradient_clipping_bounds_every_step_of_agent_and_ms(learning_rollout):
+    """With max_grad_norm 1e-3 every optimizer step gets gradients of norm 1e-3 at most, agent and MS
+    apart, and the clip binds (the raw norms are far larger)."""
+    agent, r, args = learning_rollout
+    agent, args = copy.deepcopy(agent), dataclasses.replace(args, max_grad_norm=1e-3, update_epochs=2)
+    ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
+    data = MSDataset(1000, 1)
+    for state in r.obs[:100, 0]:
+        data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
+    data.end_episode(0, 1.0, 0.0)
+    optimizer = RecordingAdam(agent.parameters(), ms.parameters(), lr=args.learning_rate)
+    b = prepare_batch(agent, None, r, 0.5, args)
+    assert update(agent, ms, optimizer, b, data, 0.5, args, torch.Generator().manual_seed(1))["ms_trained"]
+    norms = np.array(optimizer.grad_norms)
+    assert norms.shape == (8, 2) and np.all(norms <= 1e-3 * (1 + 1e-5)) and np.all(norms > 0.99e-3), norms
+
+
+def test_norm_adv_normalises_each_minibatch_of_advantages(learning_rollout):
+    """With --norm-adv the update cannot tell advantages A from 3 A + 5; without, it can."""
+    for norm_adv in (True, False):
+        actors = []
+        for scale, shift in ((1.0, 0.0), (3.0, 5.0)):
+            def edit(b):
+                b["advantages"] = scale * (b["advantages"] - b["advantages"].mean()) + shift
+            agent, _, _, _ = one_update(learning_rollout, edit, norm_adv=norm_adv)
+            actors.append(torch.cat([p.detach().flatten() for p in agent.actor_mean.parameters()]))
+        gap = (actors[0] - actors[1]).abs().max().item()
+        assert gap < 1e-6 if norm_adv else gap > 1e-3, (norm_adv, gap)
+
+
+@pytest.mark.parametrize("anneal", [True, False])
+def test_learning_rate_anneals_linearly_or_stays(tmp_path, monkeypatch, anneal):
+    """The optimizer's rate at iteration k of n is lr * (1 - (k - 1) / n), or lr with --no-anneal-lr; and
+    progress.csv logs it."""
+    used, real_update = [], ppo_ms.update
+
+    def watched_update(agent, ms, optimizer, *a):
+        used.append([group["lr"] for group in optimizer.param_groups])
+        return real_update(agent, ms, optimizer, *a)
+    monkeypatch.setattr(ppo_ms, "update", watched_update)
+    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, learning_rate=1e-3, anneal_lr=anneal))
+    n = 512 // 128
+    expected = [1e-3 * (1 - (k - 1) / n) if anneal else 1e-3 for k in range(1, n + 1)]
+    assert [set(lrs) for lrs in used] == [{lr} for lr in expected]
+    assert [float(row["learning_rate"]) for row in load_progress(tmp_path / "run")] == expected
 
 
 class RewardRecorder(gym.Wrapper):
