@@ -485,10 +485,76 @@ def test_bad_checkpoints(tmp_path, capsys, checkpoint):
         assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error:")
 
 
-def test_save_best_keeps_the_best_agent(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False, save_best=True))
-    agent, _ = ppo_ms.load_agent(str(tmp_path / "run" / "agent_best.pt"))
-    assert agent is not None
+def test_save_best_writes_at_each_new_maximum_of_the_10_episode_mean(tmp_path, monkeypatch):
+    runs, episodes, saved = [], [], []
+
+    class Recorded(RunState):
+        def __init__(self, *a):
+            super().__init__(*a)
+            runs.append(self)
+    real_log, real_save = ppo_ms.log_iteration, ppo_ms.save_agent
+
+    def watched_log(*a):
+        episodes.append(len(runs[0].returns))  # the episodes ended by the end of this iteration
+        real_log(*a)
+
+    def watched_save(path, agent, ms, args):
+        saved.append((len(episodes), os.path.basename(path), copy.deepcopy(agent.state_dict())))
+        real_save(path, agent, ms, args)
+    for name, replacement in (("RunState", Recorded), ("log_iteration", watched_log), ("save_agent", watched_save)):
+        monkeypatch.setattr(ppo_ms, name, replacement)
+    ppo_ms.train(tiny_args(tmp_path, ms=False, save_best=True, num_steps=32, total_timesteps=1024))
+    returns, best, maxima = runs[0].returns, -math.inf, []
+    for iteration, n in enumerate(episodes, 1):  # the mean of the last 10 episodes, computed here
+        if n and np.mean(returns[:n][-10:]) > best:
+            best = np.mean(returns[:n][-10:])
+            maxima.append(iteration)
+    best_saves = [(k, state) for k, name, state in saved if name == "agent_best.pt"]
+    assert [k for k, _ in best_saves] == maxima and 2 <= len(maxima) < len(episodes) - 2, (maxima, episodes)
+    on_disk = load_ckpt(tmp_path / "run", "agent_best.pt")["agent"]  # the agent of the last maximum
+    assert all(torch.equal(on_disk[key], value) for key, value in best_saves[-1][1].items())
+
+
+def test_inverted_pendulum_checkpoint_without_norm_obs_acts_as_the_agent_in_memory(tmp_path, monkeypatch):
+    """Action bounds [-3, 3] and --no-norm-obs survive save and load: act() is the trained agent's."""
+    made = []
+
+    class Recorded(Agent):
+        def __init__(self, *a):
+            super().__init__(*a)
+            made.append(self)
+    monkeypatch.setattr(ppo_ms, "Agent", Recorded)
+    ppo_ms.train(tiny_args(tmp_path, env_id="InvertedPendulum-v4", norm_obs=False, ms_threshold=-1e9))
+    trained = made[0]
+    loaded, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+    assert ckpt["args"]["norm_obs"] is False and not loaded.obs_norm.enabled
+    assert trained.obs_norm.count > 100  # statistics were kept, and must stay unused
+    assert loaded.low.tolist() == [-3.0] and loaded.high.tolist() == [3.0]
+    states = np.random.default_rng(0).normal(size=(200, 4)) * np.array([0.2, 0.2, 1.0, 1.0]) * 5
+    np.testing.assert_array_equal(loaded.act(states), trained.act(states))
+    with torch.no_grad():  # the bounds at work: a mean action 0.6 is the env's 1.8
+        loaded.actor_mean[-2].weight.zero_()
+        loaded.actor_mean[-2].bias.fill_(math.atanh(0.6))
+    np.testing.assert_allclose(loaded.act(states), 1.8, rtol=1e-6)
+
+
+class ResetRecorder(gym.Wrapper):
+    """Keeps the seed of every reset."""
+
+    def __init__(self, env, seeds):
+        super().__init__(env)
+        self.seeds = seeds
+
+    def reset(self, **kw):
+        self.seeds.append(kw.get("seed"))
+        return self.env.reset(**kw)
+
+
+def test_noisy_test_episode_k_starts_from_reset_eval_seed_plus_k(tmp_path, monkeypatch):
+    seeds, make = [], gym.make
+    monkeypatch.setattr(ppo_ms.gym, "make", lambda *a, **k: ResetRecorder(make(*a, **k), seeds))
+    stats = ppo_ms.run_evaluation(Agent(11, 3), Args(eval_episodes=4, eval_seed=77), "Hopper-v4", str(tmp_path))
+    assert seeds == [77, 78, 79, 80] and stats["episodes"] == 4
 
 
 def test_sigint_keeps_checkpoint_and_logs(tmp_path):
