@@ -110,7 +110,8 @@ def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed
             torch.testing.assert_close(blp, agent_lp, rtol=1e-12, atol=1e-9)
             advantages = torch.randn(batch, generator=gen, dtype=torch.float64)
             _, log_ratio = clipped_policy_loss(agent_lp, blp, advantages, 0.2)
-            torch.testing.assert_close(log_ratio.exp(), torch.ones(batch, dtype=torch.float64), rtol=0, atol=1e-9)
+            ones = torch.ones(batch, dtype=torch.float64)
+            torch.testing.assert_close(log_ratio.exp(), ones, rtol=0, atol=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
@@ -138,13 +139,17 @@ def test_mixture_logprob_formula_bounds_and_selected(act_dim, batch, std, p, see
 # ----------------------------------------------------------------------------- 4. std schedule
 def test_std_schedule_table1_boundaries():
     std = lambda step, preset: std_schedule(step, *STD_PRESETS[preset])
-    assert [std(s, "standard") for s in (0, 249_999, 250_000, 499_999, 500_000)] == [0.6, 0.6, 0.55, 0.55, 0.5]
-    assert std(2_250_000, "standard") == 0.15 and std(2_500_000, "standard") == 0.1 and std(10**8, "standard") == 0.1
+    steps = (0, 249_999, 250_000, 499_999, 500_000)
+    assert [std(s, "standard") for s in steps] == [0.6, 0.6, 0.55, 0.55, 0.5]
+    assert std(2_250_000, "standard") == 0.15 and std(2_500_000, "standard") == 0.1
+    assert std(10**8, "standard") == 0.1
     assert [std(s, "greedy") for s in (0, 149_999, 150_000, 300_000)] == [0.6, 0.6, 0.52, 0.44]
-    assert std(1_050_000, "greedy") == 0.04 and std(1_200_000, "greedy") == 0.01 and std(10**8, "greedy") == 0.01
+    assert std(1_050_000, "greedy") == 0.04 and std(1_200_000, "greedy") == 0.01
+    assert std(10**8, "greedy") == 0.01
 
 
-@given(preset=st.sampled_from(["standard", "greedy"]), steps=st.lists(st.integers(0, 10**8), min_size=2, max_size=20))
+@given(preset=st.sampled_from(["standard", "greedy"]),
+       steps=st.lists(st.integers(0, 10**8), min_size=2, max_size=20))
 def test_std_schedule_non_increasing_never_below_min(preset, steps):
     params = STD_PRESETS[preset]
     values = [std_schedule(s, *params) for s in sorted(steps)]
@@ -166,7 +171,8 @@ def test_threshold_sources_and_missing_table_entry():
     a = Args(env_id="Pendulum-v1")
     with pytest.raises(ppo_ms.UsageError, match="--ppo-best-return"):
         ppo_ms.fixed_threshold(a)
-    assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=-200.0, ms_threshold_factor=0.5)) == -300.0
+    pendulum = Args(env_id="Pendulum-v1", ppo_best_return=-200.0, ms_threshold_factor=0.5)
+    assert ppo_ms.fixed_threshold(pendulum) == -300.0
     assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold=7.0, ppo_best_return=1.0)) == 7.0
     assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold_mode="dynamic")) is None
     for env_id, best in ppo_ms.REFERENCE_BEST_RETURNS.items():
@@ -229,7 +235,8 @@ def test_dataset_episodes_are_whole_real_trajectories(tmp_path, monkeypatch):
             made.append(self)
     monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
     threshold = 15.0
-    ppo_ms.train(tiny_args(tmp_path, num_steps=32, total_timesteps=1024, ms_threshold=threshold, ms_dataset_size=400))
+    ppo_ms.train(tiny_args(tmp_path, num_steps=32, total_timesteps=1024, ms_threshold=threshold,
+                           ms_dataset_size=400))
     data = made[0]
     assert 0 < len(data) <= 400 and len(data.episodes) >= 2
     env = gym.make("Hopper-v4").unwrapped
@@ -305,14 +312,16 @@ def test_same_seed_same_run(tmp_path):
         assert ca[part].keys() == cb[part].keys()
         assert all(torch.equal(ca[part][k], cb[part][k]) for k in ca[part])
     ppo_ms.train(tiny_args(tmp_path / "c", ms_threshold=-1e9, seed=2))
-    assert not torch.equal(ca["agent"]["actor_mean.0.weight"], load_ckpt(tmp_path / "c" / "run")["agent"]["actor_mean.0.weight"])
+    other = load_ckpt(tmp_path / "c" / "run")["agent"]["actor_mean.0.weight"]
+    assert not torch.equal(ca["agent"]["actor_mean.0.weight"], other)
 
 
 # ----------------------------------------------------------------------------- 10. end to end
 @pytest.mark.parametrize("env_id", ["Hopper-v4", "BipedalWalker-v3"])
 def test_end_to_end_files(tmp_path, env_id):
-    r = run_cli("--env-id", env_id, "--total-timesteps", "1536", "--num-steps", "256", "--num-minibatches", "4",
-                "--update-epochs", "2", "--ms-threshold", "-1e9", "--output-dir", str(tmp_path), "--run-name", "e2e",
+    r = run_cli("--env-id", env_id, "--total-timesteps", "1536", "--num-steps", "256",
+                "--num-minibatches", "4", "--update-epochs", "2", "--ms-threshold", "-1e9",
+                "--output-dir", str(tmp_path), "--run-name", "e2e",
                 "--eval-episodes", "2", "--no-progress")
     assert r.returncode == 0, r.stderr
     run_dir = tmp_path / "e2e"
@@ -368,7 +377,8 @@ BAD_INPUT = [
 
 @pytest.mark.parametrize("flags,words", BAD_INPUT)
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
-    small = ["--total-timesteps", "256", "--num-steps", "64", "--num-minibatches", "4"]  # if a check is missed
+    # small, in case a check is missed
+    small = ["--total-timesteps", "256", "--num-steps", "64", "--num-minibatches", "4"]
     with pytest.raises(SystemExit) as exit_info:
         ppo_ms.main(["--output-dir", str(tmp_path), *small, *flags])
     assert exit_info.value.code == 2
@@ -378,22 +388,26 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
 
 
 # Each checked flag's interval, written out here rather than read from ppo_ms.INTERVALS
-CHECKED_INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
+CHECKED_INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]",
+                     "ms_threshold_factor": "[0, 1)",
                      **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
-                     **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                     **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches",
+                                      "update_epochs",
                                       "ms_dataset_size", "torch_threads", "video_episodes", "learning_rate",
                                       "clip_coef", "max_grad_norm", "target_kl"], "(0, inf)")}
 
 
 def test_check_args_at_both_ends_of_every_interval():
-    """`[`/`]` accept their end, `(`/`)` refuse it; one step beyond is refused and one step inside accepted."""
+    """`[`/`]` accept their end, `(`/`)` refuse it; one step beyond is refused, one step inside
+    accepted."""
     assert set(CHECKED_INTERVALS) == set(ppo_ms.INTERVALS)
     base = dict(total_timesteps=1, num_steps=1, num_minibatches=1)  # 1 is inside every interval of these
     int_flags = {f.name for f in dataclasses.fields(Args) if f.type is int}
     wrong = []
     for name, interval in CHECKED_INTERVALS.items():
         low, high = (float(x) for x in interval[1:-1].split(","))
-        for end, closed, inward in ((low, interval[0] == "[", math.inf), (high, interval[-1] == "]", -math.inf)):
+        ends = ((low, interval[0] == "[", math.inf), (high, interval[-1] == "]", -math.inf))
+        for end, closed, inward in ends:
             if math.isinf(end):
                 continue
             step = (lambda x, to: int(x + math.copysign(1, to))) if name in int_flags else np.nextafter
@@ -465,12 +479,14 @@ def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
     with open(tmp_path / "evaluated" / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     returns = np.array([float(r["return"]) for r in rows])
-    assert stats["episodes"] == len(rows) == 7 and stats["env_id"] == "Hopper-v4" and stats["noise"] == "mixed"
+    assert stats["episodes"] == len(rows) == 7
+    assert stats["env_id"] == "Hopper-v4" and stats["noise"] == "mixed"
     assert stats["mean"] == pytest.approx(returns.mean()) and stats["std"] == pytest.approx(returns.std())
     assert stats["median"] == pytest.approx(np.median(returns))
     assert stats["max"] == returns.max() and stats["min"] == returns.min()
     # beside the checkpoint when no run name is given
-    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2", "--eval-noise", "none"])
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
+                 "--eval-noise", "none"])
     assert json.loads((tmp_path / "run" / "eval.json").read_text())["noise"] == "none"
 
 
@@ -501,7 +517,8 @@ def test_save_best_writes_at_each_new_maximum_of_the_10_episode_mean(tmp_path, m
     def watched_save(path, agent, ms, args):
         saved.append((len(episodes), os.path.basename(path), copy.deepcopy(agent.state_dict())))
         real_save(path, agent, ms, args)
-    for name, replacement in (("RunState", Recorded), ("log_iteration", watched_log), ("save_agent", watched_save)):
+    watched = {"RunState": Recorded, "log_iteration": watched_log, "save_agent": watched_save}
+    for name, replacement in watched.items():
         monkeypatch.setattr(ppo_ms, name, replacement)
     ppo_ms.train(tiny_args(tmp_path, ms=False, save_best=True, num_steps=32, total_timesteps=1024))
     returns, best, maxima = runs[0].returns, -math.inf, []
@@ -553,7 +570,8 @@ class ResetRecorder(gym.Wrapper):
 def test_noisy_test_episode_k_starts_from_reset_eval_seed_plus_k(tmp_path, monkeypatch):
     seeds, make = [], gym.make
     monkeypatch.setattr(ppo_ms.gym, "make", lambda *a, **k: ResetRecorder(make(*a, **k), seeds))
-    stats = ppo_ms.run_evaluation(Agent(11, 3), Args(eval_episodes=4, eval_seed=77), "Hopper-v4", str(tmp_path))
+    args = Args(eval_episodes=4, eval_seed=77)
+    stats = ppo_ms.run_evaluation(Agent(11, 3), args, "Hopper-v4", str(tmp_path))
     assert seeds == [77, 78, 79, 80] and stats["episodes"] == 4
 
 
@@ -565,8 +583,10 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     progress = tmp_path / "stopped" / "progress.csv"
     deadline = time.time() + 900  # a hang guard only: the signal waits for the rows, however slow the machine
+
+    def progress_rows():
+        return len(progress.read_text().splitlines()) - 1 if progress.exists() else 0
     try:  # a failed test must not leave a 2M-step training behind
-        progress_rows = lambda: len(progress.read_text().splitlines()) - 1 if progress.exists() else 0  # noqa: E731
         while progress_rows() < 2 and proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)
         assert proc.poll() is None and progress_rows() >= 2, "the run ended or wrote no two progress rows"
@@ -584,7 +604,8 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
 
 
 def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monkeypatch):
-    """SIGTERM raises KeyboardInterrupt while train() runs; any other exception leaves the caller's handler."""
+    """SIGTERM raises KeyboardInterrupt while train() runs; any other exception gives the caller's
+    handler back."""
     inside = []
 
     def broken_update(*a):
@@ -601,7 +622,7 @@ def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monke
         signal.signal(signal.SIGTERM, previous)
 
 
-# ----------------------------------------------------------------------------- Alg. 1, step by step, in the trainer's phases
+# ----------------------------------------------------------------------------- Alg. 1 in the trainer's phases
 def constant_net(obs_dim, act_dim, value):
     """An MS whose mean action is `value` in every state (the Linear-Tanh stack numpy_policy mirrors)."""
     net = make_mlp(obs_dim, act_dim, 0.01, True)
@@ -697,7 +718,8 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     ms_rng = torch.Generator().manual_seed(6)
     r = collect_rollout(envs, agent, None, None, None, run, 0.3, args, ms_rng)
     states = r.obs.reshape(-1, agent.obs_dim)
-    targets = np.where(states[:, :1] > np.median(states[:, 0]), 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
+    above = states[:, :1] > np.median(states[:, 0])
+    targets = np.where(above, 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
     data = MSDataset(10_000, 1)
     for state, target in zip(states, targets.astype(np.float32)):  # one env, one long episode
         data.record(state[None], target[None])
@@ -718,7 +740,8 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
     envs, agent, _, run, args = phase_setup(num_envs=1, num_steps=512, ms_threshold=-1e9)
     data = MSDataset(10_000, 1)
     r = collect_rollout(envs, agent, None, data, None, run, 1.5, args, torch.Generator())
-    assert len(data.episodes) >= 2 and np.abs(r.actions).max() > 1.5  # std 1.5: many actions beyond the bounds
+    assert len(data.episodes) >= 2
+    assert np.abs(r.actions).max() > 1.5  # std 1.5: many actions beyond the bounds
     states, actions = (x.numpy() for x in data.tensors())
     n = len(states)  # the stored episodes are the rollout's first n steps, in order
     np.testing.assert_array_equal(states, r.obs[:n, 0])
@@ -729,7 +752,7 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
 # ----------------------------------------------------------------------------- learning: what update() does
 @pytest.fixture(scope="module")
 def learning_rollout():
-    """One Hopper rollout of a fresh agent at std 0.5; each learning test updates its own copy of the agent."""
+    """One Hopper rollout of a fresh agent at std 0.5; each learning test updates its own copy."""
     envs, agent, _, run, args = phase_setup(num_steps=256)
     r = collect_rollout(envs, agent, None, None, None, run, 0.5, args, torch.Generator())
     return agent, r, args
@@ -891,7 +914,8 @@ class RewardRecorder(gym.Wrapper):
 @pytest.fixture(scope="module")
 def pendulum_rollout():
     """InvertedPendulum with a 7-step time limit: episodes end both by falling and by the limit."""
-    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7, num_steps=96)
+    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7,
+                                            num_steps=96)
     envs = [RewardRecorder(env) for env in envs]
     scaler = ppo_ms.RewardScaler(3, args.gamma)
     r = collect_rollout(envs, agent, None, None, scaler, run, 0.8, args, torch.Generator())
@@ -913,7 +937,8 @@ def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
         for t, i in zip(*np.nonzero(r.dones)):  # a done step's advantage is its TD error alone
             bootstrap = 0.0 if r.terminations[t, i] else value(r.truncated_final[(t, i)])
             assert bootstrap != 0.0 or r.terminations[t, i]
-            assert adv[t, i] == pytest.approx(r.rewards[t, i] + args.gamma * bootstrap - values[t, i], abs=1e-4)
+            td_error = r.rewards[t, i] + args.gamma * bootstrap - values[t, i]
+            assert adv[t, i] == pytest.approx(td_error, abs=1e-4)
         # value targets against a direct computation: GAE written out episode by episode
         last = [value(o) for o in r.last_obs]
         for i in range(N):
@@ -1007,7 +1032,8 @@ def test_dynamic_threshold_drops_what_falls_below(tmp_path, monkeypatch):
             ended.append((float(episode_return), threshold))
             super().end_episode(env_index, episode_return, threshold)
     monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
-    s = ppo_ms.train(tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8, total_timesteps=1024))
+    s = ppo_ms.train(tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8,
+                               total_timesteps=1024))
     final = threshold_ms(s["best_return"], 0.8)
     assert s["ms_threshold"] == pytest.approx(final)
     best = -math.inf
@@ -1051,7 +1077,8 @@ def test_eq_4_5_penalty_on_a_constructed_batch():
     actions = torch.tensor([[1.0, 0.0], [1.0, 3.0]])
     behavior_mean = torch.tensor([[0.5, 0.0], [1.0, 2.0]])
     l_e, gap = penalty(actor_mean, actions, behavior_mean)
-    assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4) and gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
+    assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4)
+    assert gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
 
 
 def test_penalty_columns_in_progress(trained_run):
@@ -1111,9 +1138,10 @@ def test_noise_is_uniform_over_its_whole_range():
         assert abs(x.mean()) < 0.003
 
 
-# ----------------------------------------------------------------------------- speed code against its reference
+# ----------------------------------------------------------------------------- speed code and its reference
 @settings(max_examples=30, deadline=None)
-@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6), norm_obs=st.booleans())
+@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6),
+       norm_obs=st.booleans())
 def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed, norm_obs):
     gen = torch.Generator().manual_seed(seed)
     agent = Agent(obs_dim, act_dim, norm_obs)
@@ -1122,13 +1150,14 @@ def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed, norm_obs):
         for p in agent.actor_mean.parameters():
             p.add_(torch.randn(p.shape, generator=gen) * 0.1)  # as training moves them
     states = (torch.randn(32, obs_dim, generator=gen) * 4).numpy()
-    states = np.concatenate([states, 100 * states])  # x100: iteration 1's HalfCheetah, where the +-10 clip binds
+    states = np.concatenate([states, 100 * states])  # x100 (iteration 1's HalfCheetah): the clip binds
     with torch.no_grad():
         reference = agent.mean_action(torch.from_numpy(states)).numpy()
     if norm_obs:
         scaled = (states - agent.obs_norm.mean.numpy()) / np.sqrt(agent.obs_norm.var.numpy() + 1e-8)
         assert np.abs(scaled).max() > 10.0
-    np.testing.assert_allclose(ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)(states), reference, atol=1e-5)
+    mean_action = ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)
+    np.testing.assert_allclose(mean_action(states), reference, atol=1e-5)
 
 
 def test_obs_normaliser_moments_equal_numpy_over_all_batches():
@@ -1163,7 +1192,8 @@ def test_numpy_policy_refuses_other_architectures():
 # ----------------------------------------------------------------------------- using a trained agent
 def test_eval_episodes_zero_means_no_test(tmp_path):
     r = run_cli("--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
-                "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path), "--run-name", "r",
+                "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path),
+                "--run-name", "r",
                 "--no-progress")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
@@ -1189,13 +1219,15 @@ def x_rendering_works():
         return False
     probe = "import gymnasium as g; e = g.make('Hopper-v4', render_mode='rgb_array'); e.reset(); e.render()"
     env = {**os.environ, "MUJOCO_GL": "glx"}
-    return subprocess.run([sys.executable, "-c", probe], capture_output=True, env=env, timeout=120).returncode == 0
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, env=env, timeout=120)
+    return r.returncode == 0
 
 
 def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
     if x_rendering_works():
         pytest.skip("X rendering works here: MUJOCO_GL=glx is a GL backend on this machine")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}  # mujoco loads it; gymnasium renders none
+    # mujoco loads glx; gymnasium renders with none
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}
     r = subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), "--eval-only", "--checkpoint",
                         str(checkpoint), "--eval-episodes", "1", "--capture-video"],
                        capture_output=True, text=True, timeout=120, env=env, cwd=HERE)
@@ -1215,10 +1247,12 @@ def test_readme_act_example_runs_as_written(checkpoint):
 
 
 def test_value_loss_is_half_the_clipped_mse():
-    new, old, returns = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.9]), torch.tensor([2.0, 1.0, 2.5])
+    new, old = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.9])
+    returns = torch.tensor([2.0, 1.0, 2.5])
     # unclipped: 0.5 * mean((new - R)^2); clipped: the worse of that and old + clip(new - old, +-0.2)
     assert ppo_ms.value_loss(new, old, returns, 0.2, False).item() == pytest.approx(0.5 * (1 + 1 + 0.25) / 3)
-    assert ppo_ms.value_loss(new, old, returns, 0.2, True).item() == pytest.approx(0.5 * (1.8**2 + 1 + 0.25) / 3)
+    clipped = ppo_ms.value_loss(new, old, returns, 0.2, True).item()
+    assert clipped == pytest.approx(0.5 * (1.8**2 + 1 + 0.25) / 3)
 
 
 def test_actions_are_rescaled_to_the_env_bounds():
