@@ -1,11 +1,19 @@
-"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py's mechanism and
+"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py or report.py and
 count the bugs the suite catches (a test fails) and the ones it misses.
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python mutate.py            # every mutant, about 10 minutes
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python mutate.py            # every mutant
     python mutate.py --only 3 7                                 # some of them
+    python mutate.py --check                                    # each mutant's line is in its file once
 
-Each mutant is a copy of the repository in a temporary folder with one line of ppo_ms.py changed;
-the suite runs there with `pytest -x` (stop at the first failure), minus its slowest CLI tests.
+Each mutant is a copy of the repository in a temporary folder with one line changed; the tests of
+that file run there with `pytest -x` (stop at the first failure): test_ppo_ms.py minus its slowest
+CLI tests for ppo_ms.py, test_report.py for report.py. A mutant whose line is not in its file
+exactly once is refused before anything runs.
+
+Left out, as they cannot change behaviour: the clip in act() (the mean action is a Tanh output,
+already inside [-1, 1]); the entropy term's sign in the loss (a constant with a fixed std: no gradient,
+and the loss itself is not logged); `kl >= target_kl` for `kl > target_kl` (differs only when a float
+KL equals the target exactly).
 """
 import argparse
 import os
@@ -16,8 +24,15 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-# (what the bug is, a line of ppo_ms.py, what it becomes)
-MUTANTS = [
+LOSS = "loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss"
+V_LOSS = 'v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,'
+PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()'
+SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
+NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
+MS_LOSS = "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
+PPO_MEAN = 'ppo_mean = np.mean([r[score] for r in scored(groups[(key[0], "ppo", key[2])], score)])'
+# {file: [(what the bug is, a line of the file, what it becomes)]}
+MUTANTS = {"ppo_ms.py": [
     ("Eq. 4.2: MS never draws an action",
      "mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))", "mean = mean"),
     ("Eq. 4.2: MS draws with probability p, not 1 - p", "< args.ms_p).numpy()", "> args.ms_p).numpy()"),
@@ -32,9 +47,9 @@ MUTANTS = [
     ("Eq. 4.4: max instead of min", "surrogate = torch.min(", "surrogate = torch.max("),
     ("Eq. 4.4: clip range too wide", "ratio.clamp(1 - clip_coef, 1 + clip_coef)",
      "ratio.clamp(1 - clip_coef, 2 + clip_coef)"),
-    ("Eq. 4.1: MS's targets shuffled", "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()",
+    ("Eq. 4.1: MS's targets shuffled", MS_LOSS,
      "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx.flip(0)]) ** 2).mean()"),
-    ("Eq. 4.1: MS's target sign flipped", "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()",
+    ("Eq. 4.1: MS's target sign flipped", MS_LOSS,
      "ms_loss = ((ms(ms_nstates[ms_idx]) + ms_actions[ms_idx]) ** 2).mean()"),
     ("Dataset_MS stores unclipped actions", "ms_dataset.record(run.next_obs, policy_action)",
      "ms_dataset.record(run.next_obs, action)"),
@@ -45,11 +60,13 @@ MUTANTS = [
     ("next values shifted", "np.concatenate([values[1:], value_of", "np.concatenate([values[:-1], value_of"),
     ("GAE runs across episode ends", "last = delta + gamma * gae_lambda * (1.0 - dones[t]) * last",
      "last = delta + gamma * gae_lambda * last"),
-    ("reward scaling resets on termination only", "reward_scaler(reward, done)", "reward_scaler(reward, term)"),
+    ("reward scaling resets on termination only", "reward_scaler(reward, done)",
+     "reward_scaler(reward, term)"),
     ("reward scaling never resets", "ret[dones] = 0.0", "pass"),
     ("normaliser updated twice an iteration", 'agent.obs_norm.update(batch["obs"])',
      'agent.obs_norm.update(batch["obs"]) or agent.obs_norm.update(batch["obs"])'),
-    ("std schedule on iterations", "std = std_schedule(run.global_step,", "std = std_schedule(iteration * 100,"),
+    ("std schedule on iterations", "std = std_schedule(run.global_step,",
+     "std = std_schedule(iteration * 100,"),
     ("dynamic threshold keeps what falls below", "ms_dataset.drop_below(run.threshold)", "pass"),
     ("Table 4 counts swapped",
      "counts = torch.stack([(is_clipped & ~ms_drawn).sum(), (is_clipped & ms_drawn).sum()])",
@@ -68,47 +85,149 @@ MUTANTS = [
      "multiplied = state * rng.uniform(1.0, 1.0, state.shape)"),
     ("act() forgets the env's bounds", "return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)",
      "return mean.clip(-1.0, 1.0)"),
-    ("the rollout forgets the env's bounds", "env_action = to_env_action(policy_action, agent.low, agent.high)",
-     "env_action = policy_action"),
+    ("the rollout forgets the env's bounds",
+     "env_action = to_env_action(policy_action, agent.low, agent.high)", "env_action = policy_action"),
     ("value loss not halved", "return 0.5 * loss.mean()", "return loss.mean()"),
-    ("a flag's range not checked", 'raise UsageError(f"{flag(f.name)} must lie in {interval}, got {value}")', "pass"),
+    ("a flag's range not checked", 'raise UsageError(f"{flag(f.name)} must lie in {interval}, got {value}")',
+     "pass"),
     ("NaN flags pass", "if isinstance(value, float) and not math.isfinite(value):", "if False:"),
-    ("the video records a frame too few", "if video_dir and k < video_episodes:  # the frame of the state acted on",
+    ("the video records a frame too few",
+     "if video_dir and k < video_episodes:  # the frame of the state acted on",
      "if video_dir and k < video_episodes and lengths[-1]:  # the frame of the state acted on"),
-]
+    # issue 18: the update's own arithmetic
+    ("gradient ascent on the clipped objective", LOSS,
+     "loss = -pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss"),
+    ("the value loss's sign flipped", LOSS,
+     "loss = pg_loss - args.ent_coef * entropy - args.vf_coef * v_loss"),
+    ("the critic trained towards the advantages", V_LOSS,
+     'v_loss = value_loss(new_value, b["values"][idx], b["advantages"][idx], args.clip_coef,'),
+    ("no learning-rate annealing",
+     "lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0)",
+     "lr = args.learning_rate"),
+    ("the annealed rate never reaches the optimizer", 'group["lr"] = lr', 'group["lr"] = args.learning_rate'),
+    ("target_kl ignored", "if args.target_kl is not None and kl > args.target_kl:", "if False:"),
+    ("Eq. 4.5: the penalty left out of the loss", PENALTY, "loss = loss"),
+    ("Eq. 4.5: the penalty's sign flipped", PENALTY,
+     'loss = loss - args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()'),
+    ("no gradient clipping", "nn.utils.clip_grad_norm_(net.parameters(), args.max_grad_norm)", "pass"),
+    ("MS's gradient not clipped", "for net in (agent, ms) if train_ms else (agent,):",
+     "for net in (agent,):"),
+    ("norm_adv ignored", "if args.norm_adv:", "if False:"),
+    # issue 18: exact values
+    ("rewards left unscaled", SCALED, "return rewards.clip(-10.0, 10.0)"),
+    ("scaled rewards not clipped", SCALED, "return rewards / math.sqrt(self.var + 1e-8)"),
+    ("merge_moments without its delta^2 term",
+     "m2 = var * count + batch_var * batch_count + delta**2 * count * batch_count / total",
+     "m2 = var * count + batch_var * batch_count"),
+    ("the normaliser's batch variance unbiased", "raw_obs.var(0, unbiased=False)",
+     "raw_obs.var(0, unbiased=True)"),
+    ("the numpy policy without its +-10 clip", NUMPY_NORM,
+     "x = (raw_obs - mean) * scale if obs_norm.enabled else raw_obs"),
+    ("the numpy policy normalises with norm_obs off", NUMPY_NORM,
+     "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0)"),
+    ("check_args reads ] as open", '(value <= high if interval[-1] == "]" else value < high)',
+     '(value < high if interval[-1] == "]" else value < high)'),
+    ("check_args reads [ as open", '(low <= value if interval[0] == "[" else low < value)',
+     '(low < value if interval[0] == "[" else low < value)'),
+    # issue 18: round trips
+    ("load_agent ignores norm_obs",
+     'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)',
+     'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], True, *bounds)'),
+    ("load_agent drops the action bounds",
+     'bounds = [None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high")]',
+     "bounds = [None, None]"),
+    ("save_agent drops the action bounds",
+     'bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}',
+     'bounds = {"low": None, "high": None}'),
+    ("--save-best saves every iteration", "if args.save_best and avg_return > best_avg_return:",
+     "if args.save_best:"),
+    ("--save-best never raises its bar", "best_avg_return = avg_return", "pass"),
+    ("every noisy-test episode from reset(seed=eval_seed)", "env.reset(seed=seed + k)[0]",
+     "env.reset(seed=seed)[0]"),
+    ("SIGTERM's handler restored only when the loop ends normally",
+     "finally:  # whatever ends the loop, SIGTERM gets its old handler back",
+     "else:  # whatever ends the loop, SIGTERM gets its old handler back"),
+], "report.py": [
+    ("the IQM's CI is a 50% interval", "lambda s: np.array([metrics.aggregate_iqm(s)]),",
+     "lambda s: np.array([metrics.aggregate_iqm(s)]), confidence_interval_size=0.5,"),
+    ("P(improvement)'s CI is a 50% interval", '{"p": (x, y)}, metrics.probability_of_improvement,',
+     '{"p": (x, y)}, metrics.probability_of_improvement, confidence_interval_size=0.5,'),
+    ("the noisy test normalised by PPO's training mean", PPO_MEAN,
+     'ppo_mean = np.mean([r["final_avg_return"] for r in scored(groups[(key[0], "ppo", key[2])], score)])'),
+]}
 SLOW = "not sigint and not through_the_cli and not end_to_end and not readme and not eval_episodes_zero"
+TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "report.py": ["test_report.py"]}
+FILES = ["ppo_ms.py", "test_ppo_ms.py", "report.py", "test_report.py", "run_all.sh", "README.md", "results"]
 
 
-def run_mutant(description, old, new):
+def repository_files():
+    """The files of this checkout (tracked and new, not ignored), or the few the tests read outside git."""
+    git = ["git", "-C", HERE, "ls-files", "-z", "--cached", "--others", "--exclude-standard"]
+    try:
+        listed = subprocess.run(git, capture_output=True, text=True, check=True).stdout.split("\0")
+    except (OSError, subprocess.CalledProcessError):
+        return FILES
+    return [name for name in listed if name and os.path.isfile(os.path.join(HERE, name))]
+
+
+def refused(chosen):
+    """Why each chosen mutant cannot run: its line is not in its file exactly once, or it changes nothing."""
+    why = []
+    for k, (path, description, old, new) in chosen:
+        count = open(os.path.join(HERE, path)).read().count(old)
+        if count != 1 or old == new:
+            why.append(f"mutant {k} ({description!r}): its line is in {path} {count} times, not once"
+                       if count != 1 else f"mutant {k} ({description!r}) changes nothing")
+    return why
+
+
+def run_mutant(path, old, new):
     """True if the suite catches the mutant."""
     with tempfile.TemporaryDirectory() as tmp:
-        for name in ("ppo_ms.py", "test_ppo_ms.py", "README.md"):
-            shutil.copy(os.path.join(HERE, name), tmp)
-        path = os.path.join(tmp, "ppo_ms.py")
-        source = open(path).read()
-        if source.count(old) != 1:
-            raise SystemExit(f"error: mutant {description!r}: its line is not in ppo_ms.py exactly once")
-        with open(path, "w") as f:
+        for name in repository_files():
+            source = os.path.join(HERE, name)
+            os.makedirs(os.path.dirname(os.path.join(tmp, name)), exist_ok=True)
+            if os.path.isdir(source):
+                shutil.copytree(source, os.path.join(tmp, name))
+            else:
+                shutil.copy2(source, os.path.join(tmp, name))
+        target = os.path.join(tmp, path)
+        with open(target) as f:
+            source = f.read()
+        with open(target, "w") as f:
             f.write(source.replace(old, new))
+        env = {"OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", **os.environ}
+        command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS[path]]
         try:
-            r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-k", SLOW,
-                                "test_ppo_ms.py"], cwd=tmp, capture_output=True, text=True, timeout=300)
-        except subprocess.TimeoutExpired:  # the suite, which takes a minute, hung on the bug: caught
+            r = subprocess.run(command, cwd=tmp, capture_output=True, text=True, timeout=900, env=env)
+        except subprocess.TimeoutExpired:  # the suite, which takes a minute or two, hung on the bug: caught
             return True
         return r.returncode != 0
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", type=int, nargs="*", help="mutant numbers (1-based)")
+    parser.add_argument("--check", action="store_true",
+                        help="only check that every mutant's line is found once")
     a = parser.parse_args()
-    chosen = [(k, m) for k, m in enumerate(MUTANTS, 1) if not a.only or k in a.only]
+    every = [(path, *m) for path, mutants in MUTANTS.items() for m in mutants]
+    chosen = [(k, m) for k, m in enumerate(every, 1) if not a.only or k in a.only]
+    why = refused(chosen)
+    if why:
+        sys.exit("error: " + "\nerror: ".join(why))
+    if a.check:
+        print(f"{len(chosen)} mutants, each line found once in its file")
+        return
     caught = 0
-    for k, (description, old, new) in chosen:
+    for k, (path, description, old, new) in chosen:
         start = time.time()
-        hit = run_mutant(description, old, new)
+        hit = run_mutant(path, old, new)
         caught += hit
-        print(f"{k:3d} {'caught' if hit else 'MISSED':7s} {time.time() - start:5.0f} s  {description}", flush=True)
+        seconds = time.time() - start
+        verdict = "caught" if hit else "MISSED"
+        print(f"{k:3d} {verdict:7s} {seconds:5.0f} s  {path}: {description}", flush=True)
     print(f"mutation score: {caught} of {len(chosen)} mutants caught")
     sys.exit(0 if caught == len(chosen) else 1)
 
