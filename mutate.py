@@ -155,7 +155,7 @@ MUTANTS = {"ppo_ms.py": [
     ("the noisy test normalised by PPO's training mean", PPO_MEAN,
      'ppo_mean = np.mean([r["final_avg_return"] for r in scored(groups[(key[0], "ppo", key[2])], score)])'),
 ]}
-SLOW = "not sigint and not through_the_cli and not end_to_end and not readme and not eval_episodes_zero"
+SLOW = "not sigint and not through_the_cli and not end_to_end and not readme"
 TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "report.py": ["test_report.py"]}
 FILES = ["ppo_ms.py", "test_ppo_ms.py", "report.py", "test_report.py", "run_all.sh", "README.md", "results"]
 

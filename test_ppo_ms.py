@@ -1191,11 +1191,9 @@ def test_numpy_policy_refuses_other_architectures():
 
 # ----------------------------------------------------------------------------- using a trained agent
 def test_eval_episodes_zero_means_no_test(tmp_path):
-    r = run_cli("--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
-                "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path),
-                "--run-name", "r",
-                "--no-progress")
-    assert r.returncode == 0, r.stderr
+    ppo_ms.main(["--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
+                 "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path),
+                 "--run-name", "r", "--no-progress"])  # in the process: end_to_end runs the CLI
     assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
 
 
