@@ -1,6 +1,7 @@
 """Tests of ppo_ms.py: the paper's invariants (hypothesis where inputs vary), each step of Alg. 1
-checked inside the trainer's own phases, the files a run writes, bad input, noisy testing, videos
-and interruption. `pytest` runs them (and test_report.py) in about a minute and a half."""
+checked inside the trainer's own phases, what one update() learns on a fixed batch, exact values
+against numpy, the files a run writes and their round trips, bad input, noisy testing, videos and
+interruption. `pytest` runs them and test_report.py (README, "Tests": the count and the time)."""
 import copy
 import csv
 import dataclasses
