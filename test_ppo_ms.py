@@ -579,9 +579,12 @@ def test_noisy_test_episode_k_starts_from_reset_eval_seed_plus_k(tmp_path, monke
 def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     flags = ["--total-timesteps", "2000000", "--output-dir", str(tmp_path), "--run-name", "stopped",
              "--ms-threshold", "-1e9", "--num-steps", "256", "--no-progress"]
+    # SIGINT as a terminal sends it: a shell that starts pytest in the background (`pytest &`) makes it
+    # ignored, the child inherits that, and Python then never turns it into KeyboardInterrupt
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags], cwd=HERE,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+                            env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     progress = tmp_path / "stopped" / "progress.csv"
     deadline = time.time() + 900  # a hang guard only: the signal waits for the rows, however slow the machine
 
