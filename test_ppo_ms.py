@@ -389,32 +389,31 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
 
 
 # Each checked flag's interval, written out here rather than read from ppo_ms.INTERVALS
-CHECKED_INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]",
-                     "ms_threshold_factor": "[0, 1)",
-                     **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
-                     **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches",
-                                      "update_epochs",
-                                      "ms_dataset_size", "torch_threads", "video_episodes", "learning_rate",
-                                      "clip_coef", "max_grad_norm", "target_kl"], "(0, inf)")}
+CHECKED_INTERVALS = {
+    "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
+    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
+    **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                     "ms_dataset_size", "torch_threads", "video_episodes", "learning_rate", "clip_coef",
+                     "max_grad_norm", "target_kl"], "(0, inf)")}
 
 
 def test_check_args_at_both_ends_of_every_interval():
-    """`[`/`]` accept their end, `(`/`)` refuse it; one step beyond is refused, one step inside
-    accepted."""
+    """`[`/`]` accept their end, `(`/`)` refuse it; one step beyond an end is refused, one step inside
+    accepted (a step: 1 for an int flag, the next float for a float one)."""
     assert set(CHECKED_INTERVALS) == set(ppo_ms.INTERVALS)
     base = dict(total_timesteps=1, num_steps=1, num_minibatches=1)  # 1 is inside every interval of these
     int_flags = {f.name for f in dataclasses.fields(Args) if f.type is int}
     wrong = []
     for name, interval in CHECKED_INTERVALS.items():
+        def step(x, towards):
+            if name in int_flags:
+                return int(x + math.copysign(1, towards))
+            return float(np.nextafter(x, towards))
         low, high = (float(x) for x in interval[1:-1].split(","))
         ends = ((low, interval[0] == "[", math.inf), (high, interval[-1] == "]", -math.inf))
-        for end, closed, inward in ends:
-            if math.isinf(end):
-                continue
-            step = (lambda x, to: int(x + math.copysign(1, to))) if name in int_flags else np.nextafter
-            outward = -inward
-            for value, ok in ((end, closed), (step(end, outward), False), (step(end, inward), True)):
-                value = int(value) if name in int_flags else float(value)
+        for end, closed, inward in ((e, c, i) for e, c, i in ends if math.isfinite(e)):
+            end = int(end) if name in int_flags else end
+            for value, ok in ((end, closed), (step(end, -inward), False), (step(end, inward), True)):
                 try:
                     ppo_ms.check_args(Args(**{**base, name: value}))
                     accepted = True
