@@ -1,11 +1,15 @@
 """Tests of ppo_ms.py: the paper's invariants (hypothesis where inputs vary), each step of Alg. 1
-checked inside the trainer's own phases, the files a run writes, bad input, noisy testing, videos
-and interruption. `pytest` runs them (and test_report.py) in about a minute and a half."""
+checked inside the trainer's own phases, what one update() learns on a fixed batch, exact values
+against numpy, the files a run writes and their round trips, bad input, noisy testing, videos and
+interruption. `pytest` runs them and test_report.py (README, "Tests": the count and the time)."""
+import copy
 import csv
+import dataclasses
 import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import ppo_ms
@@ -24,6 +28,10 @@ from ppo_ms import (STD_PRESETS, Agent, Args, MSDataset, RunState, behavior_logp
                     prepare_batch, ratio_stats, std_schedule, threshold_ms, update)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # gymnasium: "v4 is out of date"
+# The same examples on every machine, and no stored failure replayed on one machine only; loaded before
+# the @settings below, which inherit it
+settings.register_profile("ppo_ms", derandomize=True, database=None)
+settings.load_profile("ppo_ms")
 HERE = os.path.dirname(os.path.abspath(__file__))
 # A few iterations of 2 envs x 64 steps: seconds per run, episodes spanning rollouts
 TINY = dict(env_id="Hopper-v4", num_envs=2, num_steps=64, num_minibatches=4, update_epochs=2,
@@ -32,6 +40,22 @@ TINY = dict(env_id="Hopper-v4", num_envs=2, num_steps=64, num_minibatches=4, upd
 
 def tiny_args(tmp_path, **kw):
     return Args(**{**TINY, "output_dir": str(tmp_path), "run_name": "run", **kw})
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory):
+    """One tiny Hopper run with MS on, shared by the tests that only need a trained agent (read-only)."""
+    out = tmp_path_factory.mktemp("trained")
+    ppo_ms.train(tiny_args(out, ms_threshold=-1e9))
+    return out / "run"
+
+
+@pytest.fixture
+def checkpoint(trained_run, tmp_path):
+    """The shared run's agent.pt copied to tmp_path/run/agent.pt, so that a test may write beside it."""
+    (tmp_path / "run").mkdir()
+    shutil.copy(trained_run / "agent.pt", tmp_path / "run" / "agent.pt")
+    return tmp_path / "run" / "agent.pt"
 
 
 def load_progress(run_dir):
@@ -69,22 +93,26 @@ def test_p_one_is_ppo_bit_for_bit(tmp_path, mode):
 @settings(max_examples=50, deadline=None)
 @given(obs_dim=st.integers(1, 12), act_dim=st.integers(1, 6), batch=st.integers(1, 32),
        std=st.floats(0.01, 1.0), p=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+@example(obs_dim=12, act_dim=6, batch=32, std=0.05, p=0.37, seed=89)  # float32: |ratio - 1| = 2.4e-4
 def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed):
+    """In float64: log-probs reach -4000 at std 0.05, where float32's spacing is 2.4e-4."""
     gen = torch.Generator().manual_seed(seed)
-    actor = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen)
-    ms = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen)
+    actor = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen).double()
+    ms = make_mlp(obs_dim, act_dim, 0.01, True, generator=gen).double()
     ms.load_state_dict(actor.state_dict())
-    states = torch.randn(batch, obs_dim, generator=gen)
-    actions = torch.randn(batch, act_dim, generator=gen)
+    states = torch.randn(batch, obs_dim, generator=gen, dtype=torch.float64)
+    actions = torch.randn(batch, act_dim, generator=gen, dtype=torch.float64)
     use_agent = torch.rand(batch, generator=gen) < p
     with torch.no_grad():
         agent_mean, ms_mean = actor(states), ms(states)
         agent_lp = gaussian_logprob(actions, agent_mean, std)
         for mode in ("mixture", "selected"):
             blp = behavior_logprob(actions, agent_mean, ms_mean, std, p, use_agent, mode)
-            torch.testing.assert_close(blp, agent_lp, rtol=1e-5, atol=1e-4)
-            _, log_ratio = clipped_policy_loss(agent_lp, blp, torch.randn(batch, generator=gen), 0.2)
-            torch.testing.assert_close(log_ratio.exp(), torch.ones(batch), rtol=0, atol=1e-4)
+            torch.testing.assert_close(blp, agent_lp, rtol=1e-12, atol=1e-9)
+            advantages = torch.randn(batch, generator=gen, dtype=torch.float64)
+            _, log_ratio = clipped_policy_loss(agent_lp, blp, advantages, 0.2)
+            ones = torch.ones(batch, dtype=torch.float64)
+            torch.testing.assert_close(log_ratio.exp(), ones, rtol=0, atol=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
@@ -112,13 +140,17 @@ def test_mixture_logprob_formula_bounds_and_selected(act_dim, batch, std, p, see
 # ----------------------------------------------------------------------------- 4. std schedule
 def test_std_schedule_table1_boundaries():
     std = lambda step, preset: std_schedule(step, *STD_PRESETS[preset])
-    assert [std(s, "standard") for s in (0, 249_999, 250_000, 499_999, 500_000)] == [0.6, 0.6, 0.55, 0.55, 0.5]
-    assert std(2_250_000, "standard") == 0.15 and std(2_500_000, "standard") == 0.1 and std(10**8, "standard") == 0.1
+    steps = (0, 249_999, 250_000, 499_999, 500_000)
+    assert [std(s, "standard") for s in steps] == [0.6, 0.6, 0.55, 0.55, 0.5]
+    assert std(2_250_000, "standard") == 0.15 and std(2_500_000, "standard") == 0.1
+    assert std(10**8, "standard") == 0.1
     assert [std(s, "greedy") for s in (0, 149_999, 150_000, 300_000)] == [0.6, 0.6, 0.52, 0.44]
-    assert std(1_050_000, "greedy") == 0.04 and std(1_200_000, "greedy") == 0.01 and std(10**8, "greedy") == 0.01
+    assert std(1_050_000, "greedy") == 0.04 and std(1_200_000, "greedy") == 0.01
+    assert std(10**8, "greedy") == 0.01
 
 
-@given(preset=st.sampled_from(["standard", "greedy"]), steps=st.lists(st.integers(0, 10**8), min_size=2, max_size=20))
+@given(preset=st.sampled_from(["standard", "greedy"]),
+       steps=st.lists(st.integers(0, 10**8), min_size=2, max_size=20))
 def test_std_schedule_non_increasing_never_below_min(preset, steps):
     params = STD_PRESETS[preset]
     values = [std_schedule(s, *params) for s in sorted(steps)]
@@ -140,7 +172,8 @@ def test_threshold_sources_and_missing_table_entry():
     a = Args(env_id="Pendulum-v1")
     with pytest.raises(ppo_ms.UsageError, match="--ppo-best-return"):
         ppo_ms.fixed_threshold(a)
-    assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=-200.0, ms_threshold_factor=0.5)) == -300.0
+    pendulum = Args(env_id="Pendulum-v1", ppo_best_return=-200.0, ms_threshold_factor=0.5)
+    assert ppo_ms.fixed_threshold(pendulum) == -300.0
     assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold=7.0, ppo_best_return=1.0)) == 7.0
     assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold_mode="dynamic")) is None
     for env_id, best in ppo_ms.REFERENCE_BEST_RETURNS.items():
@@ -203,7 +236,8 @@ def test_dataset_episodes_are_whole_real_trajectories(tmp_path, monkeypatch):
             made.append(self)
     monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
     threshold = 15.0
-    ppo_ms.train(tiny_args(tmp_path, num_steps=32, total_timesteps=1024, ms_threshold=threshold, ms_dataset_size=400))
+    ppo_ms.train(tiny_args(tmp_path, num_steps=32, total_timesteps=1024, ms_threshold=threshold,
+                           ms_dataset_size=400))
     data = made[0]
     assert 0 < len(data) <= 400 and len(data.episodes) >= 2
     env = gym.make("Hopper-v4").unwrapped
@@ -279,14 +313,16 @@ def test_same_seed_same_run(tmp_path):
         assert ca[part].keys() == cb[part].keys()
         assert all(torch.equal(ca[part][k], cb[part][k]) for k in ca[part])
     ppo_ms.train(tiny_args(tmp_path / "c", ms_threshold=-1e9, seed=2))
-    assert not torch.equal(ca["agent"]["actor_mean.0.weight"], load_ckpt(tmp_path / "c" / "run")["agent"]["actor_mean.0.weight"])
+    other = load_ckpt(tmp_path / "c" / "run")["agent"]["actor_mean.0.weight"]
+    assert not torch.equal(ca["agent"]["actor_mean.0.weight"], other)
 
 
 # ----------------------------------------------------------------------------- 10. end to end
 @pytest.mark.parametrize("env_id", ["Hopper-v4", "BipedalWalker-v3"])
 def test_end_to_end_files(tmp_path, env_id):
-    r = run_cli("--env-id", env_id, "--total-timesteps", "1536", "--num-steps", "256", "--num-minibatches", "4",
-                "--update-epochs", "2", "--ms-threshold", "-1e9", "--output-dir", str(tmp_path), "--run-name", "e2e",
+    r = run_cli("--env-id", env_id, "--total-timesteps", "1536", "--num-steps", "256",
+                "--num-minibatches", "4", "--update-epochs", "2", "--ms-threshold", "-1e9",
+                "--output-dir", str(tmp_path), "--run-name", "e2e",
                 "--eval-episodes", "2", "--no-progress")
     assert r.returncode == 0, r.stderr
     run_dir = tmp_path / "e2e"
@@ -342,13 +378,51 @@ BAD_INPUT = [
 
 @pytest.mark.parametrize("flags,words", BAD_INPUT)
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
-    small = ["--total-timesteps", "256", "--num-steps", "64", "--num-minibatches", "4"]  # if a check is missed
+    # small, in case a check is missed
+    small = ["--total-timesteps", "256", "--num-steps", "64", "--num-minibatches", "4"]
     with pytest.raises(SystemExit) as exit_info:
         ppo_ms.main(["--output-dir", str(tmp_path), *small, *flags])
     assert exit_info.value.code == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last.startswith("error:") and words in last
     assert not os.listdir(tmp_path)  # nothing was started
+
+
+# Each checked flag's interval, written out here rather than read from ppo_ms.INTERVALS
+CHECKED_INTERVALS = {
+    "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
+    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
+    **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                     "ms_dataset_size", "torch_threads", "video_episodes", "learning_rate", "clip_coef",
+                     "max_grad_norm", "target_kl"], "(0, inf)")}
+
+
+def test_check_args_at_both_ends_of_every_interval():
+    """`[`/`]` accept their end, `(`/`)` refuse it; one step beyond an end is refused, one step inside
+    accepted (a step: 1 for an int flag, the next float for a float one)."""
+    assert set(CHECKED_INTERVALS) == set(ppo_ms.INTERVALS)
+    base = dict(total_timesteps=1, num_steps=1, num_minibatches=1)  # 1 is inside every interval of these
+    int_flags = {f.name for f in dataclasses.fields(Args) if f.type is int}
+    wrong = []
+    for name, interval in CHECKED_INTERVALS.items():
+        def step(x, towards):
+            if name in int_flags:
+                return int(x + math.copysign(1, towards))
+            return float(np.nextafter(x, towards))
+        low, high = (float(x) for x in interval[1:-1].split(","))
+        ends = ((low, interval[0] == "[", math.inf), (high, interval[-1] == "]", -math.inf))
+        for end, closed, inward in ((e, c, i) for e, c, i in ends if math.isfinite(e)):
+            end = int(end) if name in int_flags else end
+            for value, ok in ((end, closed), (step(end, -inward), False), (step(end, inward), True)):
+                try:
+                    ppo_ms.check_args(Args(**{**base, name: value}))
+                    accepted = True
+                except ppo_ms.UsageError as e:
+                    accepted = False
+                    assert f"--{name.replace('_', '-')} must lie in {interval}" in str(e), str(e)
+                if accepted != ok:
+                    wrong.append(f"--{name} {value!r} {'accepted' if accepted else 'refused'}")
+    assert not wrong, wrong
 
 
 def test_bad_input_through_the_cli(tmp_path):
@@ -382,9 +456,8 @@ def test_mixed_noise_uses_both_types_equally():
     assert abs(additive - n / 2) <= 4.5 * math.sqrt(n / 4)
 
 
-def test_saved_agent_acts_identically_and_normaliser_is_frozen(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
-    agent, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+def test_saved_agent_acts_identically_and_normaliser_is_frozen(checkpoint):
+    agent, ckpt = ppo_ms.load_agent(str(checkpoint))
     fresh = ppo_ms.Agent(11, 3)
     fresh.load_state_dict(ckpt["agent"])
     assert agent.obs_norm.count > 1  # statistics were saved
@@ -398,57 +471,130 @@ def test_saved_agent_acts_identically_and_normaliser_is_frozen(tmp_path):
     assert ppo_ms.evaluate(agent, "Hopper-v4", 5, "mixed", 0) == (returns, lengths)
 
 
-def test_eval_only_writes_both_files(tmp_path, capsys):
-    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
-    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "7",
+def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "7",
                  "--output-dir", str(tmp_path), "--run-name", "evaluated"])
     assert "median" in capsys.readouterr().out
     stats = json.loads((tmp_path / "evaluated" / "eval.json").read_text())
     with open(tmp_path / "evaluated" / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     returns = np.array([float(r["return"]) for r in rows])
-    assert stats["episodes"] == len(rows) == 7 and stats["env_id"] == "Hopper-v4" and stats["noise"] == "mixed"
+    assert stats["episodes"] == len(rows) == 7
+    assert stats["env_id"] == "Hopper-v4" and stats["noise"] == "mixed"
     assert stats["mean"] == pytest.approx(returns.mean()) and stats["std"] == pytest.approx(returns.std())
     assert stats["median"] == pytest.approx(np.median(returns))
     assert stats["max"] == returns.max() and stats["min"] == returns.min()
     # beside the checkpoint when no run name is given
-    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "2",
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
                  "--eval-noise", "none"])
     assert json.loads((tmp_path / "run" / "eval.json").read_text())["noise"] == "none"
 
 
-def test_bad_checkpoints(tmp_path, capsys):
+def test_bad_checkpoints(tmp_path, capsys, checkpoint):
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"not a checkpoint")
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
     for flags, words in ((["--checkpoint", str(bad)], "cannot load"),
-                         (["--checkpoint", str(tmp_path / "run" / "agent.pt"), "--env-id", "HalfCheetah-v4"], "sizes")):
+                         (["--checkpoint", str(checkpoint), "--env-id", "HalfCheetah-v4"], "sizes")):
         with pytest.raises(SystemExit) as exit_info:
             ppo_ms.main(["--eval-only", *flags])
         assert exit_info.value.code == 2
         assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error:")
 
 
-def test_save_best_keeps_the_best_agent(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False, save_best=True))
-    agent, _ = ppo_ms.load_agent(str(tmp_path / "run" / "agent_best.pt"))
-    assert agent is not None
+def test_save_best_writes_at_each_new_maximum_of_the_10_episode_mean(tmp_path, monkeypatch):
+    runs, episodes, saved = [], [], []
+
+    class Recorded(RunState):
+        def __init__(self, *a):
+            super().__init__(*a)
+            runs.append(self)
+    real_log, real_save = ppo_ms.log_iteration, ppo_ms.save_agent
+
+    def watched_log(*a):
+        episodes.append(len(runs[0].returns))  # the episodes ended by the end of this iteration
+        real_log(*a)
+
+    def watched_save(path, agent, ms, args):
+        saved.append((len(episodes), os.path.basename(path), copy.deepcopy(agent.state_dict())))
+        real_save(path, agent, ms, args)
+    watched = {"RunState": Recorded, "log_iteration": watched_log, "save_agent": watched_save}
+    for name, replacement in watched.items():
+        monkeypatch.setattr(ppo_ms, name, replacement)
+    ppo_ms.train(tiny_args(tmp_path, ms=False, save_best=True, num_steps=32, total_timesteps=1024))
+    returns, best, maxima = runs[0].returns, -math.inf, []
+    for iteration, n in enumerate(episodes, 1):  # the mean of the last 10 episodes, computed here
+        if n and np.mean(returns[:n][-10:]) > best:
+            best = np.mean(returns[:n][-10:])
+            maxima.append(iteration)
+    best_saves = [(k, state) for k, name, state in saved if name == "agent_best.pt"]
+    assert [k for k, _ in best_saves] == maxima and 2 <= len(maxima) < len(episodes) - 2, (maxima, episodes)
+    on_disk = load_ckpt(tmp_path / "run", "agent_best.pt")["agent"]  # the agent of the last maximum
+    assert all(torch.equal(on_disk[key], value) for key, value in best_saves[-1][1].items())
+
+
+def test_inverted_pendulum_checkpoint_without_norm_obs_acts_as_the_agent_in_memory(tmp_path, monkeypatch):
+    """Action bounds [-3, 3] and --no-norm-obs survive save and load: act() is the trained agent's."""
+    made = []
+
+    class Recorded(Agent):
+        def __init__(self, *a):
+            super().__init__(*a)
+            made.append(self)
+    monkeypatch.setattr(ppo_ms, "Agent", Recorded)
+    ppo_ms.train(tiny_args(tmp_path, env_id="InvertedPendulum-v4", norm_obs=False, ms_threshold=-1e9))
+    trained = made[0]
+    loaded, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+    assert ckpt["args"]["norm_obs"] is False and not loaded.obs_norm.enabled
+    assert trained.obs_norm.count > 100  # statistics were kept, and must stay unused
+    assert loaded.low.tolist() == [-3.0] and loaded.high.tolist() == [3.0]
+    states = np.random.default_rng(0).normal(size=(200, 4)) * np.array([0.2, 0.2, 1.0, 1.0]) * 5
+    np.testing.assert_array_equal(loaded.act(states), trained.act(states))
+    with torch.no_grad():  # the bounds at work: a mean action 0.6 is the env's 1.8
+        loaded.actor_mean[-2].weight.zero_()
+        loaded.actor_mean[-2].bias.fill_(math.atanh(0.6))
+    np.testing.assert_allclose(loaded.act(states), 1.8, rtol=1e-6)
+
+
+class ResetRecorder(gym.Wrapper):
+    """Keeps the seed of every reset."""
+
+    def __init__(self, env, seeds):
+        super().__init__(env)
+        self.seeds = seeds
+
+    def reset(self, **kw):
+        self.seeds.append(kw.get("seed"))
+        return self.env.reset(**kw)
+
+
+def test_noisy_test_episode_k_starts_from_reset_eval_seed_plus_k(tmp_path, monkeypatch):
+    seeds, make = [], gym.make
+    monkeypatch.setattr(ppo_ms.gym, "make", lambda *a, **k: ResetRecorder(make(*a, **k), seeds))
+    args = Args(eval_episodes=4, eval_seed=77)
+    stats = ppo_ms.run_evaluation(Agent(11, 3), args, "Hopper-v4", str(tmp_path))
+    assert seeds == [77, 78, 79, 80] and stats["episodes"] == 4
 
 
 def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     flags = ["--total-timesteps", "2000000", "--output-dir", str(tmp_path), "--run-name", "stopped",
              "--ms-threshold", "-1e9", "--num-steps", "256", "--no-progress"]
+    # SIGINT as a terminal sends it: a shell that starts pytest in the background (`pytest &`) makes it
+    # ignored, the child inherits that, and Python then never turns it into KeyboardInterrupt
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags], cwd=HERE,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+                            env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     progress = tmp_path / "stopped" / "progress.csv"
-    deadline = time.time() + 120
+    deadline = time.time() + 900  # a hang guard only: the signal waits for the rows, however slow the machine
+
+    def progress_rows():
+        return len(progress.read_text().splitlines()) - 1 if progress.exists() else 0
     try:  # a failed test must not leave a 2M-step training behind
-        progress_rows = lambda: len(progress.read_text().splitlines()) if progress.exists() else 0  # noqa: E731
-        while time.time() < deadline and progress_rows() < 3:
+        while progress_rows() < 2 and proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)
+        assert proc.poll() is None and progress_rows() >= 2, "the run ended or wrote no two progress rows"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=600)
     finally:
         proc.kill()
     assert proc.returncode == 130, err
@@ -460,7 +606,26 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path / "stopped"))
 
 
-# ----------------------------------------------------------------------------- Alg. 1, step by step, in the trainer's phases
+def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monkeypatch):
+    """SIGTERM raises KeyboardInterrupt while train() runs; any other exception gives the caller's
+    handler back."""
+    inside = []
+
+    def broken_update(*a):
+        inside.append(signal.getsignal(signal.SIGTERM))
+        raise RuntimeError("a bug inside the loop")
+    monkeypatch.setattr(ppo_ms, "update", broken_update)
+    own = lambda signum, frame: None  # noqa: E731
+    previous = signal.signal(signal.SIGTERM, own)
+    try:
+        with pytest.raises(RuntimeError, match="inside the loop"):
+            ppo_ms.train(tiny_args(tmp_path, ms=False))
+        assert inside == [signal.default_int_handler] and signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# ----------------------------------------------------------------------------- Alg. 1 in the trainer's phases
 def constant_net(obs_dim, act_dim, value):
     """An MS whose mean action is `value` in every state (the Linear-Tanh stack numpy_policy mirrors)."""
     net = make_mlp(obs_dim, act_dim, 0.01, True)
@@ -556,7 +721,8 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     ms_rng = torch.Generator().manual_seed(6)
     r = collect_rollout(envs, agent, None, None, None, run, 0.3, args, ms_rng)
     states = r.obs.reshape(-1, agent.obs_dim)
-    targets = np.where(states[:, :1] > np.median(states[:, 0]), 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
+    above = states[:, :1] > np.median(states[:, 0])
+    targets = np.where(above, 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
     data = MSDataset(10_000, 1)
     for state, target in zip(states, targets.astype(np.float32)):  # one env, one long episode
         data.record(state[None], target[None])
@@ -577,7 +743,8 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
     envs, agent, _, run, args = phase_setup(num_envs=1, num_steps=512, ms_threshold=-1e9)
     data = MSDataset(10_000, 1)
     r = collect_rollout(envs, agent, None, data, None, run, 1.5, args, torch.Generator())
-    assert len(data.episodes) >= 2 and np.abs(r.actions).max() > 1.5  # std 1.5: many actions beyond the bounds
+    assert len(data.episodes) >= 2
+    assert np.abs(r.actions).max() > 1.5  # std 1.5: many actions beyond the bounds
     states, actions = (x.numpy() for x in data.tensors())
     n = len(states)  # the stored episodes are the rollout's first n steps, in order
     np.testing.assert_array_equal(states, r.obs[:n, 0])
@@ -585,19 +752,184 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
     assert r.dones[n - 1, 0] and not r.dones[:n - 1, 0].all()
 
 
+# ----------------------------------------------------------------------------- learning: what update() does
+@pytest.fixture(scope="module")
+def learning_rollout():
+    """One Hopper rollout of a fresh agent at std 0.5; each learning test updates its own copy."""
+    envs, agent, _, run, args = phase_setup(num_steps=256)
+    r = collect_rollout(envs, agent, None, None, None, run, 0.5, args, torch.Generator())
+    return agent, r, args
+
+
+class RecordingAdam(torch.optim.Adam):
+    """Adam that records, before each step, the gradient norm of each part (a list of parameters) it holds."""
+
+    def __init__(self, *parts, lr):
+        self.parts, self.grad_norms = [list(part) for part in parts], []
+        super().__init__([p for part in self.parts for p in part], lr=lr, eps=1e-5)
+
+    def step(self, closure=None):
+        self.grad_norms.append([torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in part])).item()
+                                for part in self.parts])
+        return super().step(closure)
+
+
+def one_update(learning_rollout, edit=lambda b: None, **kw):
+    """(agent, batch, stats, optimizer) after one update() of a copy of the agent on the fixed batch,
+    edited by edit(batch) first; kw changes the Args."""
+    agent, r, args = learning_rollout
+    agent, args = copy.deepcopy(agent), dataclasses.replace(args, **kw)
+    b = prepare_batch(agent, None, r, 0.5, args)
+    edit(b)
+    optimizer = RecordingAdam(agent.parameters(), lr=args.learning_rate)
+    torch.manual_seed(0)  # the minibatches' order
+    stats = update(agent, None, optimizer, b, None, 0.5, args, None)
+    return agent, b, stats, optimizer
+
+
+def test_one_update_lowers_both_losses_and_moves_the_log_probs_with_the_advantages(learning_rollout):
+    """Advantage +1 where an action's first dimension lies above the actor's mean, -1 below: the update
+    must raise the log-prob of the first group, lower the other's, lower the clipped surrogate (Eq. 4.4)
+    and the value loss (Eq. 3.5) on this batch."""
+    agent0, _, _ = learning_rollout
+
+    def edit(b):
+        with torch.no_grad():
+            above = b["actions"][:, 0] > agent0.actor_mean(b["nobs"])[:, 0]
+        b["advantages"] = torch.where(above, 1.0, -1.0)
+    agent, b, _, _ = one_update(learning_rollout, edit)
+    advantages = (b["advantages"] - b["advantages"].mean()) / b["advantages"].std()
+
+    def losses(net):
+        with torch.no_grad():
+            logprob = gaussian_logprob(b["actions"], net.actor_mean(b["nobs"]), 0.5)
+            pg_loss, _ = clipped_policy_loss(logprob, b["behavior_lp"], advantages, 0.2)
+            v_loss = ppo_ms.value_loss(net.critic(b["nobs"]).view(-1), b["values"], b["returns"], 0.2, False)
+        return logprob, pg_loss.item(), v_loss.item()
+    logprob_before, pg_before, v_before = losses(agent0)
+    logprob_after, pg_after, v_after = losses(agent)
+    assert pg_before == pytest.approx(0.0, abs=1e-4)  # ratio 1 on the batch it was drawn from
+    assert pg_after < pg_before - 0.05 and v_after < 0.97 * v_before, (pg_after, v_before, v_after)
+    moved, positive = logprob_after - logprob_before, b["advantages"] > 0
+    assert moved[positive].mean() > 0.05 and moved[~positive].mean() < -0.05
+    assert (moved[positive] > 0).float().mean() > 0.7 and (moved[~positive] < 0).float().mean() > 0.7
+
+
+def test_the_critic_learns_the_returns_not_the_advantages(learning_rollout):
+    """Returns 1 above the old values and advantages 1 below them: the values must rise."""
+    def edit(b):
+        b["returns"], b["advantages"] = b["values"] + 1.0, b["values"] - 1.0
+    agent0 = learning_rollout[0]
+    agent, b, _, _ = one_update(learning_rollout, edit)
+    with torch.no_grad():
+        moved = agent.critic(b["nobs"]).view(-1) - agent0.critic(b["nobs"]).view(-1)
+    assert moved.mean() > 0.2 and (moved > 0).all(), (moved.mean(), moved.min())
+
+
+def test_target_kl_stops_the_epochs():
+    """update_epochs 5 x 4 minibatches: a target_kl below the first epoch's KL stops after it."""
+    envs, agent, _, run, args = phase_setup(num_steps=256, update_epochs=5)
+    r = collect_rollout(envs, agent, None, None, None, run, 0.5, args, torch.Generator())
+    for target_kl, steps in ((None, 20), (1e9, 20), (1e-12, 4)):
+        _, _, stats, optimizer = one_update((agent, r, args), target_kl=target_kl)
+        assert len(optimizer.grad_norms) == steps, target_kl
+        assert stats["approx_kl"] > 1e-12
+        if target_kl == 1e-12:
+            assert stats["approx_kl"] > target_kl
+
+
+def test_penalty_coef_pulls_the_actor_towards_the_behaviour_actions():
+    """Eq. 4.5 in the loss: 70% of the actions drawn by an MS far from the actor (mean 0.5); the actor's
+    mean ends nearer the batch's actions with --penalty-coef 2 than with 0."""
+    envs, agent, ms, run, args = phase_setup(num_steps=256, ms_value=0.5, ms_p=0.3)
+    std = 0.1
+    r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(1))
+    distance = {}
+    for coef in (0.0, 2.0):
+        net, coef_args = copy.deepcopy(agent), dataclasses.replace(args, penalty_coef=coef)
+        b = prepare_batch(net, ms, r, std, coef_args)
+        torch.manual_seed(0)
+        optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate, eps=1e-5)
+        distance[coef] = update(net, None, optimizer, b, None, std, coef_args, None)["penalty"]
+    assert distance[2.0] < 0.95 * distance[0.0], distance
+
+
+def test_gradient_clipping_bounds_every_step_of_agent_and_ms(learning_rollout):
+    """With max_grad_norm 1e-3 every optimizer step gets gradients of norm 1e-3 at most, agent and MS
+    apart, and the clip binds (the raw norms are far larger)."""
+    agent, r, args = learning_rollout
+    agent, args = copy.deepcopy(agent), dataclasses.replace(args, max_grad_norm=1e-3, update_epochs=2)
+    ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
+    data = MSDataset(1000, 1)
+    for state in r.obs[:100, 0]:
+        data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
+    data.end_episode(0, 1.0, 0.0)
+    optimizer = RecordingAdam(agent.parameters(), ms.parameters(), lr=args.learning_rate)
+    b = prepare_batch(agent, None, r, 0.5, args)
+    assert update(agent, ms, optimizer, b, data, 0.5, args, torch.Generator().manual_seed(1))["ms_trained"]
+    norms = np.array(optimizer.grad_norms)
+    assert norms.shape == (8, 2) and np.all(norms <= 1e-3 * (1 + 1e-5)) and np.all(norms > 0.99e-3), norms
+
+
+def test_norm_adv_normalises_each_minibatch_of_advantages(learning_rollout):
+    """With --norm-adv the update cannot tell advantages A from 3 A + 5; without, it can."""
+    for norm_adv in (True, False):
+        actors = []
+        for scale, shift in ((1.0, 0.0), (3.0, 5.0)):
+            def edit(b):
+                b["advantages"] = scale * (b["advantages"] - b["advantages"].mean()) + shift
+            agent, _, _, _ = one_update(learning_rollout, edit, norm_adv=norm_adv)
+            actors.append(torch.cat([p.detach().flatten() for p in agent.actor_mean.parameters()]))
+        gap = (actors[0] - actors[1]).abs().max().item()
+        assert gap < 1e-6 if norm_adv else gap > 1e-3, (norm_adv, gap)
+
+
+@pytest.mark.parametrize("anneal", [True, False])
+def test_learning_rate_anneals_linearly_or_stays(tmp_path, monkeypatch, anneal):
+    """The optimizer's rate at iteration k of n is lr * (1 - (k - 1) / n), or lr with --no-anneal-lr; and
+    progress.csv logs it."""
+    used, real_update = [], ppo_ms.update
+
+    def watched_update(agent, ms, optimizer, *a):
+        used.append([group["lr"] for group in optimizer.param_groups])
+        return real_update(agent, ms, optimizer, *a)
+    monkeypatch.setattr(ppo_ms, "update", watched_update)
+    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, learning_rate=1e-3, anneal_lr=anneal))
+    n = 512 // 128
+    expected = [1e-3 * (1 - (k - 1) / n) if anneal else 1e-3 for k in range(1, n + 1)]
+    assert [set(lrs) for lrs in used] == [{lr} for lr in expected]
+    assert [float(row["learning_rate"]) for row in load_progress(tmp_path / "run")] == expected
+
+
+class RewardRecorder(gym.Wrapper):
+    """Keeps every raw reward the env pays, in order."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.rewards = []
+
+    def step(self, action):
+        obs, reward, *rest = self.env.step(action)
+        self.rewards.append(float(reward))
+        return obs, reward, *rest
+
+
 @pytest.fixture(scope="module")
 def pendulum_rollout():
     """InvertedPendulum with a 7-step time limit: episodes end both by falling and by the limit."""
-    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7, num_steps=96)
+    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7,
+                                            num_steps=96)
+    envs = [RewardRecorder(env) for env in envs]
     scaler = ppo_ms.RewardScaler(3, args.gamma)
     r = collect_rollout(envs, agent, None, None, scaler, run, 0.8, args, torch.Generator())
     truncated = r.dones & ~r.terminations
     assert r.terminations.sum() >= 3 and truncated.sum() >= 3
-    return agent, r, args, scaler
+    raw_rewards = np.array([env.rewards for env in envs]).T  # [T, N], as the rollout's
+    return agent, r, args, scaler, raw_rewards
 
 
 def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
-    agent, r, args, _ = pendulum_rollout
+    agent, r, args, _, _ = pendulum_rollout
     b = prepare_batch(agent, None, r, 0.8, args)
     value = lambda o: agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
     adv, ret = b["advantages"].numpy().reshape(r.rewards.shape), b["returns"].numpy().reshape(r.rewards.shape)
@@ -608,7 +940,8 @@ def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
         for t, i in zip(*np.nonzero(r.dones)):  # a done step's advantage is its TD error alone
             bootstrap = 0.0 if r.terminations[t, i] else value(r.truncated_final[(t, i)])
             assert bootstrap != 0.0 or r.terminations[t, i]
-            assert adv[t, i] == pytest.approx(r.rewards[t, i] + args.gamma * bootstrap - values[t, i], abs=1e-4)
+            td_error = r.rewards[t, i] + args.gamma * bootstrap - values[t, i]
+            assert adv[t, i] == pytest.approx(td_error, abs=1e-4)
         # value targets against a direct computation: GAE written out episode by episode
         last = [value(o) for o in r.last_obs]
         for i in range(N):
@@ -629,14 +962,32 @@ def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
 
 
 def test_reward_scaling_restarts_at_every_episode_end(pendulum_rollout):
-    _, r, args, scaler = pendulum_rollout
+    _, r, args, scaler, raw = pendulum_rollout
+    assert raw.shape == r.rewards.shape and np.all(raw == 1.0)  # InvertedPendulum pays 1 per step
     ret = np.zeros(r.rewards.shape[1])
-    for done in r.dones:  # InvertedPendulum pays 1 per step
+    for done in r.dones:
         ret = ret * args.gamma + 1.0
         ret[done] = 0.0
     np.testing.assert_allclose(scaler.ret, ret)
-    # and each scaled reward is 1 / sqrt(var) of those discounted returns so far, clipped
-    assert np.all(r.rewards > 0) and np.all(r.rewards <= 10.0)
+
+
+def test_each_scaled_reward_is_the_reward_over_the_running_std_of_the_returns(pendulum_rollout):
+    """Detail 10, recomputed with numpy: reward / sqrt(var of every discounted return so far + 1e-8),
+    clipped to +-10, the return restarting after each episode end."""
+    _, r, args, _, raw = pendulum_rollout
+    # RewardScaler starts from a prior of count 1e-4, mean 0 and variance 1: two pseudo-returns -1 and 1
+    seen, weights, ret = [np.array([-1.0, 1.0])], [np.full(2, 0.5e-4)], np.zeros(raw.shape[1])
+    expected = np.zeros_like(raw)
+    for t in range(len(raw)):
+        ret = ret * args.gamma + raw[t]
+        seen.append(ret)
+        weights.append(np.ones(len(ret)))
+        x, w = np.concatenate(seen), np.concatenate(weights)
+        var = np.average((x - np.average(x, weights=w)) ** 2, weights=w)
+        expected[t] = np.clip(raw[t] / np.sqrt(var + 1e-8), -10.0, 10.0)
+        ret = np.where(r.dones[t], 0.0, ret)
+    np.testing.assert_allclose(r.rewards, expected, rtol=1e-9)
+    assert (expected == 10.0).any() and (expected < 1.0).any()  # the clip binds early; later it does not
 
 
 def test_obs_normaliser_updates_once_per_iteration_after_the_update(tmp_path, monkeypatch):
@@ -684,7 +1035,8 @@ def test_dynamic_threshold_drops_what_falls_below(tmp_path, monkeypatch):
             ended.append((float(episode_return), threshold))
             super().end_episode(env_index, episode_return, threshold)
     monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
-    s = ppo_ms.train(tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8, total_timesteps=1024))
+    s = ppo_ms.train(tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8,
+                               total_timesteps=1024))
     final = threshold_ms(s["best_return"], 0.8)
     assert s["ms_threshold"] == pytest.approx(final)
     best = -math.inf
@@ -728,12 +1080,12 @@ def test_eq_4_5_penalty_on_a_constructed_batch():
     actions = torch.tensor([[1.0, 0.0], [1.0, 3.0]])
     behavior_mean = torch.tensor([[0.5, 0.0], [1.0, 2.0]])
     l_e, gap = penalty(actor_mean, actions, behavior_mean)
-    assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4) and gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
+    assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4)
+    assert gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
 
 
-def test_penalty_columns_in_progress(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
-    rows = load_progress(tmp_path / "run")
+def test_penalty_columns_in_progress(trained_run):
+    rows = load_progress(trained_run)
     for row in rows:  # L^E holds std^2 per dimension plus the gap; the gap is std-free
         assert float(row["penalty"]) > 0.5 * float(row["std"]) ** 2 > float(row["penalty_mean_gap"]) >= 0
 
@@ -748,9 +1100,8 @@ class RecordingEnv(gym.Wrapper):
 
 
 @pytest.mark.parametrize("noise", ["none", "add", "mul"])
-def test_sec_7_the_test_acts_with_the_agents_mean_action(tmp_path, monkeypatch, noise):
-    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
-    agent, ckpt = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+def test_sec_7_the_test_acts_with_the_agents_mean_action(monkeypatch, noise, checkpoint):
+    agent, ckpt = ppo_ms.load_agent(str(checkpoint))
     assert "ms" in ckpt  # MS was saved, and the test does not use it
     make = gym.make
     monkeypatch.setattr(ppo_ms.gym, "make", lambda *a, **k: RecordingEnv(make(*a, **k)))
@@ -790,20 +1141,47 @@ def test_noise_is_uniform_over_its_whole_range():
         assert abs(x.mean()) < 0.003
 
 
-# ----------------------------------------------------------------------------- speed code against its reference
-@settings(max_examples=20, deadline=None)
-@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6))
-def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed):
+# ----------------------------------------------------------------------------- speed code and its reference
+@settings(max_examples=30, deadline=None)
+@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6),
+       norm_obs=st.booleans())
+def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed, norm_obs):
     gen = torch.Generator().manual_seed(seed)
-    agent = Agent(obs_dim, act_dim)
-    agent.obs_norm.update(torch.randn(50, obs_dim, generator=gen) * 3 + 1)
+    agent = Agent(obs_dim, act_dim, norm_obs)
+    agent.obs_norm.update(torch.randn(50, obs_dim, generator=gen) * 3 + 1)  # train() updates it even when off
     with torch.no_grad():
         for p in agent.actor_mean.parameters():
             p.add_(torch.randn(p.shape, generator=gen) * 0.1)  # as training moves them
     states = (torch.randn(32, obs_dim, generator=gen) * 4).numpy()
+    states = np.concatenate([states, 100 * states])  # x100 (iteration 1's HalfCheetah): the clip binds
     with torch.no_grad():
         reference = agent.mean_action(torch.from_numpy(states)).numpy()
-    np.testing.assert_allclose(ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)(states), reference, atol=1e-6)
+    if norm_obs:
+        scaled = (states - agent.obs_norm.mean.numpy()) / np.sqrt(agent.obs_norm.var.numpy() + 1e-8)
+        assert np.abs(scaled).max() > 10.0
+    mean_action = ppo_ms.numpy_policy(agent.actor_mean, agent.obs_norm)
+    np.testing.assert_allclose(mean_action(states), reference, atol=1e-5)
+
+
+def test_obs_normaliser_moments_equal_numpy_over_all_batches():
+    """Detail 3's running statistics against numpy's over the concatenated batches (the merge is exact)."""
+    rng = np.random.default_rng(4)
+    norm = ppo_ms.ObsNormalizer(3)
+    spec = ((0.0, 1.0, 1), (6.0, 0.5, 7), (-4.0, 2.0, 64), (3.0, 1.0, 200), (-8.0, 1.0, 3))  # mean, std, size
+    batches = [rng.normal(m * np.array([1.0, -1.0, 0.5]), std, (n, 3)) for m, std, n in spec]
+    for batch in batches:
+        norm.update(torch.as_tensor(batch, dtype=torch.float32))
+    # its prior, count 1e-4, mean 0 and variance 1, as two pseudo-observations -1 and 1 of weight 0.5e-4
+    x = np.concatenate([np.full((1, 3), -1.0), np.ones((1, 3)), *(b.astype(np.float32) for b in batches)])
+    w = np.concatenate([np.full(2, 0.5e-4), np.ones(len(x) - 2)])
+    mean = np.average(x, axis=0, weights=w)
+    var = np.average((x - mean) ** 2, axis=0, weights=w)
+    assert norm.count.item() == pytest.approx(w.sum(), rel=1e-6)
+    np.testing.assert_allclose(norm.mean.numpy(), mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(norm.var.numpy(), var, rtol=1e-5)
+    # the batches' means differ by several stds: the spread between them is most of the variance
+    within = np.average([b.var(0) for b in batches], axis=0, weights=[len(b) for b in batches])
+    assert np.all(var > 2 * within)
 
 
 def test_numpy_policy_refuses_other_architectures():
@@ -816,18 +1194,16 @@ def test_numpy_policy_refuses_other_architectures():
 
 # ----------------------------------------------------------------------------- using a trained agent
 def test_eval_episodes_zero_means_no_test(tmp_path):
-    r = run_cli("--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
-                "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path), "--run-name", "r",
-                "--no-progress")
-    assert r.returncode == 0, r.stderr
+    ppo_ms.main(["--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
+                 "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path),
+                 "--run-name", "r", "--no-progress"])  # in the process: end_to_end runs the CLI
     assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
 
 
-def test_capture_video_records_the_scored_episode(tmp_path, capsys):
+def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch, checkpoint):
     import imageio_ffmpeg
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    ppo_ms.main(["--eval-only", "--checkpoint", str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "2",
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # and main()'s setdefault stays here
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
                  "--capture-video", "--video-episodes", "1", "--eval-noise", "none"])
     out = capsys.readouterr().out
     video = tmp_path / "run" / "videos" / "episode-0.mp4"
@@ -838,33 +1214,46 @@ def test_capture_video_records_the_scored_episode(tmp_path, capsys):
     assert f"episode-0.mp4: return {float(rows[0]['return']):.2f}" in out
 
 
-def test_capture_video_without_a_gl_backend_is_one_error_line(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}  # mujoco loads it; gymnasium renders none
+def x_rendering_works():
+    """Whether gymnasium renders with MUJOCO_GL=glx here (never without a DISPLAY, so no probe then)."""
+    if not os.environ.get("DISPLAY"):
+        return False
+    probe = "import gymnasium as g; e = g.make('Hopper-v4', render_mode='rgb_array'); e.reset(); e.render()"
+    env = {**os.environ, "MUJOCO_GL": "glx"}
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, env=env, timeout=120)
+    return r.returncode == 0
+
+
+def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
+    if x_rendering_works():
+        pytest.skip("X rendering works here: MUJOCO_GL=glx is a GL backend on this machine")
+    # mujoco loads glx; gymnasium renders with none
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}
     r = subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), "--eval-only", "--checkpoint",
-                        str(tmp_path / "run" / "agent.pt"), "--eval-episodes", "1", "--capture-video"],
+                        str(checkpoint), "--eval-episodes", "1", "--capture-video"],
                        capture_output=True, text=True, timeout=120, env=env, cwd=HERE)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
 
 
-def test_readme_act_example_runs_as_written(tmp_path):
-    ppo_ms.train(tiny_args(tmp_path, ms=False))
+def test_readme_act_example_runs_as_written(checkpoint):
     with open(os.path.join(HERE, "README.md")) as f:
         readme = f.read()
     code = readme.split("<!-- act example -->")[1].split("```python")[1].split("```")[0]
     assert "load_agent" in code and "agent.act(" in code
     path = code.split('load_agent("')[1].split('"')[0]
     namespace = {}
-    exec(code.replace(path, str(tmp_path / "run" / "agent.pt")), namespace)
+    exec(code.replace(path, str(checkpoint)), namespace)
     assert namespace["steps"] > 0
 
 
 def test_value_loss_is_half_the_clipped_mse():
-    new, old, returns = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.9]), torch.tensor([2.0, 1.0, 2.5])
+    new, old = torch.tensor([1.0, 0.0, 2.0]), torch.tensor([0.0, 0.0, 1.9])
+    returns = torch.tensor([2.0, 1.0, 2.5])
     # unclipped: 0.5 * mean((new - R)^2); clipped: the worse of that and old + clip(new - old, +-0.2)
     assert ppo_ms.value_loss(new, old, returns, 0.2, False).item() == pytest.approx(0.5 * (1 + 1 + 0.25) / 3)
-    assert ppo_ms.value_loss(new, old, returns, 0.2, True).item() == pytest.approx(0.5 * (1.8**2 + 1 + 0.25) / 3)
+    clipped = ppo_ms.value_loss(new, old, returns, 0.2, True).item()
+    assert clipped == pytest.approx(0.5 * (1.8**2 + 1 + 0.25) / 3)
 
 
 def test_actions_are_rescaled_to_the_env_bounds():
