@@ -30,7 +30,7 @@ PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
 MS_LOSS = "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
-PPO_MEAN = 'ppo_mean = np.mean([r[score] for r in scored(groups[(key[0], "ppo", key[2])], score)])'
+PPO_VALUES = '    x = values_of(groups, (env, "ppo", preset), score)'
 # {file: [(what the bug is, a line of the file, what it becomes)]}
 MUTANTS = {"ppo_ms.py": [
     ("Eq. 4.2: MS never draws an action",
@@ -148,12 +148,13 @@ MUTANTS = {"ppo_ms.py": [
      "finally:  # whatever ends the loop, SIGTERM gets its old handler back",
      "else:  # whatever ends the loop, SIGTERM gets its old handler back"),
 ], "report.py": [
-    ("the IQM's CI is a 50% interval", "lambda s: np.array([metrics.aggregate_iqm(s)]),",
-     "lambda s: np.array([metrics.aggregate_iqm(s)]), confidence_interval_size=0.5,"),
-    ("P(improvement)'s CI is a 50% interval", '{"p": (x, y)}, metrics.probability_of_improvement,',
-     '{"p": (x, y)}, metrics.probability_of_improvement, confidence_interval_size=0.5,'),
-    ("the noisy test normalised by PPO's training mean", PPO_MEAN,
-     'ppo_mean = np.mean([r["final_avg_return"] for r in scored(groups[(key[0], "ppo", key[2])], score)])'),
+    ("the IQM's CI is a 50% interval", '{"x": x}, interquartile_mean, reps=BOOTSTRAP_REPS)',
+     '{"x": x}, interquartile_mean, reps=BOOTSTRAP_REPS, confidence_interval_size=0.5)'),
+    ("P(improvement)'s CI is a 50% interval",
+     '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS)',
+     '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS, confidence_interval_size=0.5)'),
+    ("the noisy test normalised by PPO's training mean", PPO_VALUES,
+     '    x = values_of(groups, (env, "ppo", preset), "final_avg_return")'),
 ]}
 SLOW = "not sigint and not through_the_cli and not end_to_end and not readme"
 TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "report.py": ["test_report.py"]}

@@ -5,6 +5,7 @@ interruption. `pytest` runs them and test_report.py (README, "Tests": the count 
 import copy
 import csv
 import dataclasses
+import glob
 import hashlib
 import json
 import math
@@ -1270,3 +1271,23 @@ def test_actions_are_rescaled_to_the_env_bounds():
     with torch.no_grad():
         mean = agent.mean_action(torch.from_numpy(obs)).numpy()
     np.testing.assert_allclose(agent.act(obs), 3.0 * mean, atol=1e-6)
+
+
+def committed_agents():
+    """One committed agent of each env of the 5M study (its first run by name), with its record."""
+    first = {}
+    for path in sorted(glob.glob(os.path.join(HERE, "results", "runs_5m", "*", "agent.pt"))):
+        first.setdefault(os.path.basename(os.path.dirname(path)).split("__")[0], os.path.dirname(path))
+    return sorted(first.values())
+
+
+@pytest.mark.parametrize("record", committed_agents(), ids=os.path.basename)
+def test_a_committed_agent_reproduces_the_start_of_its_noisy_test(record):
+    with open(os.path.join(record, "eval.json")) as f:
+        recorded = json.load(f)
+    with open(os.path.join(record, "eval.csv")) as f:
+        recorded_returns = [float(row["return"]) for row in csv.DictReader(f)]
+    agent, ckpt = ppo_ms.load_agent(os.path.join(record, "agent.pt"))
+    assert ckpt["args"]["env_id"] == recorded["env_id"] and len(recorded_returns) == recorded["episodes"]
+    returns, _ = ppo_ms.evaluate(agent, recorded["env_id"], 2, recorded["noise"], recorded["eval_seed"])
+    assert returns == recorded_returns[:2]  # exactly: same agent, same seeds, same noise
