@@ -9,7 +9,8 @@
 #     EVAL_EPISODES=100 JOBS=2 RECORDS=results/runs ./run_all.sh
 # The paper's budget (5M steps, 500-episode test), with the trained agents kept:
 #   ENVS="Hopper-v4 Ant-v4 BipedalWalker-v3 HalfCheetah-v4" SEEDS=5 DYNAMIC_SEEDS=5 TOTAL_TIMESTEPS=5000000 \
-#     EVAL_EPISODES=500 JOBS=2 OUT=runs_5m RECORDS=results/runs_5m RECORD_AGENT=1 ./run_all.sh
+#     EVAL_EPISODES=500 JOBS=2 OUT=runs_5m RESULTS=results/5m RECORDS=results/runs_5m RECORD_AGENT=1 \
+#     ./run_all.sh
 # A run that fails is named, with its log, at the end, and the script exits 1; a PPO_MS run whose PPO
 # threshold run did not finish does not start.
 set -euo pipefail
