@@ -20,6 +20,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 import warnings
 
 import numpy as np
@@ -813,8 +814,8 @@ def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: 
     envs = sorted({env for (env, name, _), g in groups.items() if which(name) and g})
     if not envs:
         return
-    fig, axes = pyplot().subplots(len(keys), len(envs), figsize=(max(7.0, 4.5 * len(envs)), 3.8 * len(keys)),
-                             squeeze=False)
+    width = max(7.0, 4.5 * len(envs))
+    fig, axes = pyplot().subplots(len(keys), len(envs), figsize=(width, 3.8 * len(keys)), squeeze=False)
     for row, key, ylabel in zip(axes, keys, ylabels):
         for ax, env in zip(row, envs):
             members = [(label(n, p), g) for (e, n, p), g in groups.items() if e == env and which(n) and g]
@@ -822,7 +823,8 @@ def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: 
             ax.set_title(env, pad=10)  # above the activation ticks on the top edge
             ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
-    fig.suptitle(title, fontsize=11)
+    # a title line wider than the figure (one env) wraps, at about 12 characters an inch
+    fig.suptitle("\n".join(textwrap.fill(line, int(12 * width)) for line in title.split("\n")), fontsize=11)
     save(fig, path)
 
 
