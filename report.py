@@ -516,6 +516,14 @@ def pooled_row(score, t, p_holm, what, improvement_p, role=()):
     return "| " + " | ".join(cells) + " |"
 
 
+def pooled_rows(groups, name, preset, tests, holm_p, envs, what, role=lambda score: ()):
+    """A pooled table's rows, one per score with a test (envs[score]: its envs), rliable's unpaired P over
+    the fullest of those envs beside each."""
+    cells = {s: improvement_cell(groups, fullest(groups, [(e, name, preset) for e in envs[s]]), s)
+             for s, t in tests.items() if t}
+    return [pooled_row(s, tests[s], holm_p[s], what, cell, role(s)) for s, cell in cells.items()]
+
+
 def primary_tables(groups, name, preset):
     """The declared pooled tests of a paired variant against PPO on normalised differences, and the
     robustness check of the normalisation: (primary table, robustness table)."""
@@ -535,11 +543,8 @@ def primary_tables(groups, name, preset):
              "The AUC's test is secondary, a family of its own.", "",
              *header("score", "test", "pairs", "mean of d [95% CI]", "pairs above 0", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
-    for s, t in tests.items():
-        if t:
-            p_cell = improvement_cell(groups, fullest(groups, [(e, name, preset) for e in strata[s]]), s)
-            role = ["primary" if s in PRIMARY else "secondary"]
-            lines.append(pooled_row(s, t, holm_p[s], what, p_cell, role))
+    lines += pooled_rows(groups, name, preset, tests, holm_p, strata, what,
+                         role=lambda s: ["primary" if s in PRIMARY else "secondary"])
     wilcoxon = {}
     for s in PRIMARY:
         d = np.concatenate(list(strata[s].values())) if strata[s] else np.zeros(0)
@@ -593,10 +598,7 @@ def secondary_table(groups, name, preset):
              "AUC: its own); a secondary test, never a primary claim.", "",
              *header("score", "seeds", "mean difference [95% CI]", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
-    for s, t in tests.items():
-        if t:
-            p_cell = improvement_cell(groups, fullest(groups, [(e, name, preset) for e in samples[s]]), s)
-            lines.append(pooled_row(s, t, holm_p[s], what, p_cell))
+    lines += pooled_rows(groups, name, preset, tests, holm_p, samples, what)
     return lines
 
 
