@@ -94,7 +94,7 @@ MUTANTS = {"ppo_ms.py": [
     ("the video records a frame too few",
      "if video_dir and k < video_episodes:  # the frame of the state acted on",
      "if video_dir and k < video_episodes and lengths[-1]:  # the frame of the state acted on"),
-    # issue 18: the update's own arithmetic
+    # the update's own arithmetic
     ("gradient ascent on the clipped objective", LOSS,
      "loss = -pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss"),
     ("the value loss's sign flipped", LOSS,
@@ -113,7 +113,7 @@ MUTANTS = {"ppo_ms.py": [
     ("MS's gradient not clipped", "for net in (agent, ms) if train_ms else (agent,):",
      "for net in (agent,):"),
     ("norm_adv ignored", "if args.norm_adv:", "if False:"),
-    # issue 18: exact values
+    # exact values
     ("rewards left unscaled", SCALED, "return rewards.clip(-10.0, 10.0)"),
     ("scaled rewards not clipped", SCALED, "return rewards / math.sqrt(self.var + 1e-8)"),
     ("merge_moments without its delta^2 term",
@@ -129,7 +129,7 @@ MUTANTS = {"ppo_ms.py": [
      '(value < high if interval[-1] == "]" else value < high)'),
     ("check_args reads [ as open", '(low <= value if interval[0] == "[" else low < value)',
      '(low < value if interval[0] == "[" else low < value)'),
-    # issue 18: round trips
+    # round trips
     ("load_agent ignores norm_obs",
      'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)',
      'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], True, *bounds)'),

@@ -43,7 +43,7 @@ def tiny_args(tmp_path, **kw):
     return Args(**{**TINY, "output_dir": str(tmp_path), "run_name": "run", **kw})
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     """One tiny Hopper run with MS on, shared by the tests that only need a trained agent (read-only)."""
     out = tmp_path_factory.mktemp("trained")
