@@ -3,6 +3,7 @@
     python report.py --runs runs --out results [--expect-seeds 10] [--readme README.md] [--no-figures]
     python report.py best-return --runs runs --env-id Hopper-v4 [--preset standard --exp-name ppo --seed 1]
     python report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
+    python report.py pick-factor --runs results/runs_factor/tuning --env-id Hopper-v4 [--expect-seeds 3]
     python report.py reference-returns --runs results/runs    # ppo_ms.py's REFERENCE_BEST_RETURNS
     python report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
 
@@ -32,9 +33,12 @@ BOOTSTRAP_REPS, BOOTSTRAP_SEED = 2000, 0
 # Ant-v4's random episodes end early (139 steps on average) when the torso leaves the healthy height range.
 RANDOM_RETURN = {"Hopper-v4": 17.67, "HalfCheetah-v4": -282.49, "BipedalWalker-v3": -102.82, "Ant-v4": -46.95}
 SCORES = {"final_avg_return": "final average training return", "auc": "learning curve's AUC",
-          "test_mean": "noisy-test mean"}
-SHORT = {"final_avg_return": "training return", "auc": "AUC", "test_mean": "noisy test"}
-PRIMARY = ("final_avg_return", "test_mean")  # the declared primary tests; the AUC's is secondary
+          "test_mean": "noisy-test mean", "test_best_mean": "early-stopped agent's noisy-test mean"}
+SHORT = {"final_avg_return": "training return", "auc": "AUC", "test_mean": "noisy test",
+         "test_best_mean": "early-stopped test"}
+# The declared primary tests, Holm over those a study has (the early-stopped agents' test: the greedy
+# study's, from eval_best.json); the AUC's is secondary
+PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")
 # The paper's numbers, (PPO, PPO_MS): Table 2's final average training return, Table 3's noisy-test mean
 PAPER = {"final_avg_return": {"BipedalWalker-v3": (150.21, 190.15), "Ant-v4": (800.32, 1100.42),
                               "Hopper-v4": (1450.77, 2270.31), "HalfCheetah-v4": (1179.65, 1730.74)},
@@ -75,12 +79,16 @@ def name_fields(name):
     return {"env_id": parts[0], "exp_name": parts[1], "std_preset": parts[2], "seed": int(parts[3][1:])}
 
 
-def noisy_test(folder):
-    """(eval.json's fields, every episode's return); without eval.json's mean, the mean of eval.csv's."""
-    returns = [float(r["return"]) for r in read_csv(os.path.join(folder, "eval.csv"))]
+def noisy_test(folder, stem="eval"):
+    """(eval.json's fields, every episode's return); without eval.json's mean, the mean of eval.csv's.
+    stem eval_best: the early-stopped agent's test (run_all.sh's EVAL_BEST=1)."""
+    try:
+        returns = [float(r["return"]) for r in read_csv(os.path.join(folder, f"{stem}.csv"))]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ReportError(f"{os.path.join(folder, stem + '.csv')}: not a noisy test's returns ({e})")
     info = {}
-    if os.path.exists(os.path.join(folder, "eval.json")):
-        with open(os.path.join(folder, "eval.json")) as f:
+    if os.path.exists(os.path.join(folder, f"{stem}.json")):
+        with open(os.path.join(folder, f"{stem}.json")) as f:
             info = json.load(f)
     if "mean" not in info and returns:
         info["mean"] = float(np.mean(returns))
@@ -118,6 +126,8 @@ def load_runs(runs_dir):
         run["auc"] = area_under_curve(run["progress"])
         run["eval"], run["eval_returns"] = noisy_test(folder)
         run["test_mean"] = run["eval"].get("mean")
+        run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval_best")
+        run["test_best_mean"] = run["eval_best"].get("mean")
         finished.append(run)
     return finished, unfinished
 
@@ -367,6 +377,10 @@ def seeds_counter(groups, unfinished, expect):
 
 def label(exp_name, preset):
     name = NAMES.get(exp_name, exp_name)
+    if exp_name.startswith("ppo_ms_f"):  # the factor sweep's runs (run_all.sh SWEEP=1)
+        name = f"PPO_MS factor {exp_name[len('ppo_ms_f'):]}"
+    elif exp_name == "ppo_ms_tuned":  # the factor picked on the tuning seeds (run_all.sh TUNED_FROM=)
+        name = "PPO_MS picked factor"
     return name if preset == "standard" else f"{name} ({preset})"
 
 
@@ -416,10 +430,15 @@ def matrix(groups, keys, score, normalise=False):
     return np.stack(columns, axis=1)
 
 
+def scores_in(groups):
+    """The scores some run of the study has (the early-stopped test only where EVAL_BEST=1 made one)."""
+    return [s for s in SCORES if any(r.get(s) is not None for g in groups.values() for r in g)]
+
+
 def normalisable(groups, name):
     """Envs with a random-policy return where PPO and the method both have runs with every score."""
     return [env for env in sorted({k[0] for k in groups}) if env in RANDOM_RETURN and all(
-        scored(groups.get((env, n, "standard"), []), s) for n in ("ppo", name) for s in SCORES)]
+        scored(groups.get((env, n, "standard"), []), s) for n in ("ppo", name) for s in scores_in(groups))]
 
 
 def fullest(groups, keys):
@@ -475,10 +494,10 @@ def score_table(groups, score, seeds):
     return lines
 
 
-def noise_line(runs):
-    tested = [r for r in runs if r["eval"]]
-    noise = sorted({str(r["eval"].get("noise", "?")) for r in tested})
-    episodes = sorted({str(r["eval"].get("episodes", len(r["eval_returns"]))) for r in tested})
+def noise_line(runs, test="eval"):
+    tested = [r for r in runs if r[test]]
+    noise = sorted({str(r[test].get("noise", "?")) for r in tested})
+    episodes = sorted({str(r[test].get("episodes", len(r[f"{test}_returns"]))) for r in tested})
     return [f"Noise: {', '.join(noise) or 'none'}; episodes per agent: {', '.join(episodes) or 'none'}.", ""]
 
 
@@ -490,6 +509,11 @@ def improvement_cell(groups, keys, score):
         return "n/a"
     p = improvement(x, y, min(len(x), len(y)) >= MIN_SEEDS)
     return fmt(p[0], 2) if p[1] is None else interval(*p, digits=2)
+
+
+def primaries(tests):
+    """How many primary tests the study has: Holm's family."""
+    return sum(tests.get(s) is not None for s in PRIMARY)
 
 
 def adjusted(tests):
@@ -539,7 +563,8 @@ def primary_tables(groups, name, preset):
              "two-sided sign-flip permutation test of the mean of d (exact over all 2^n sign patterns up to "
              f"{EXACT_MAX_PAIRS} pairs, else {PERMUTATIONS:,} random ones, seed {TEST_SEED}); CI: percentile "
              f"bootstrap, seeds resampled within each env ({TEST_RESAMPLES:,} resamples, seed {TEST_SEED}). "
-             f"Holm over the {len(PRIMARY)} primary tests; a test passes when its Holm-adjusted p < {ALPHA}. "
+             f"Holm over the {primaries(tests)} primary tests; a test passes when its Holm-adjusted p < "
+             f"{ALPHA}. "
              "The AUC's test is secondary, a family of its own.", "",
              *header("score", "test", "pairs", "mean of d [95% CI]", "pairs above 0", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
@@ -594,7 +619,8 @@ def secondary_table(groups, name, preset):
              f"they are compared group against group. Over {envs}: the mean over envs of the difference of "
              f"the normalised group means ({base} 1, random 0); CI: each group of each env resampled on its "
              f"own ({TEST_RESAMPLES:,} resamples); p: the method labels shuffled within each env "
-             f"({PERMUTATIONS:,} times, seed {TEST_SEED}). Holm over the {len(PRIMARY)} scores as above (the "
+             f"({PERMUTATIONS:,} times, seed {TEST_SEED}). Holm over the "
+             f"{primaries(tests)} scores as above (the "
              "AUC: its own); a secondary test, never a primary claim.", "",
              *header("score", "seeds", "mean difference [95% CI]", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
@@ -648,13 +674,14 @@ def aggregate_table(groups):
     lines = ["Normalised score per env: (x - random) / (PPO mean - random), so PPO's mean over seeds is 1 "
              f"and a uniform random policy 0 ({randoms}); over the envs where the method has the most seeds, "
              "and the seeds all of them have.", "",
-             *header("method", "envs", "seeds per env", *(f"IQM, {SHORT[s]} [95% CI]" for s in SCORES))]
+             *header("method", "envs", "seeds per env",
+                     *(f"IQM, {SHORT[s]} [95% CI]" for s in scores_in(groups)))]
     for name in NAMES:
         keys = fullest(groups, [(e, name, "standard") for e in normalisable(groups, name)])
         if len(keys) < 2:
             continue
         envs = [k[0] for k in keys]
-        x = [matrix(groups, keys, s, normalise=True) for s in SCORES]
+        x = [matrix(groups, keys, s, normalise=True) for s in scores_in(groups)]
         cells = [interval(*iqm_ci(v), digits=2) if len(v) >= MIN_SEEDS else
                  f"mean {fmt(np.mean(v) if len(v) else None, 2)} (n < {MIN_SEEDS})" for v in x]
         seeds = " / ".join(dict.fromkeys(str(len(v)) for v in x))
@@ -708,6 +735,86 @@ def pairing_table(groups):
     return lines if len(lines) > 2 else []
 
 
+def early_stopping_table(groups):
+    """What early stopping (agent_best.pt) and MS each buy on the noisy test, in the env's units: per env
+    and preset, differences paired by seed against the PPO final agent of the same seed. Descriptive."""
+    lines = ["The noisy-test mean of each agent minus that of the final PPO agent of the same seed (the same "
+             "training run for PPO's early-stopped agent), in the env's units: mean over seeds and the pairs "
+             "above 0. Early-stopped: agent_best.pt, the agent as it was at the run's best training episode. "
+             "Descriptive.", "",
+             *header("env", "PPO final agent: mean", "PPO early-stopped", "PPO_MS final agent",
+                     "PPO_MS early-stopped")]
+
+    def cell(runs, base, score):
+        d = [r[score] - base[r["seed"]] for r in scored(runs, score) if r["seed"] in base]
+        return f"{np.mean(d):+.1f} ({sum(x > 0 for x in d)} of {len(d)})" if d else "n/a"
+    for (env, name, preset), g in groups.items():
+        ms = groups.get((env, "ppo_ms", preset), [])
+        if name != "ppo" or not scored(g, "test_best_mean"):
+            continue
+        base = {r["seed"]: r["test_mean"] for r in scored(g, "test_mean")}
+        cells = [fmt(np.mean(list(base.values())) if base else None), cell(g, base, "test_best_mean"),
+                 cell(ms, base, "test_mean"), cell(ms, base, "test_best_mean")]
+        lines.append(f"| {env}{'' if preset == 'standard' else f' ({preset})'} | {' | '.join(cells)} |")
+    return lines if len(lines) > 4 else []
+
+
+def factor_of(run, groups):
+    """Eq. 5.1's factor of a fixed-threshold PPO_MS run (threshold = best - (1 - factor) |best|), from its
+    threshold and the best return of the PPO run of its seed; None for other runs."""
+    env, name, preset = key_of(run)
+    fixed = name in ("ppo_ms", "ppo_ms_tuned") or name.startswith("ppo_ms_f")
+    if not fixed or run.get("ms_threshold") is None:
+        return None
+    best = {r["seed"]: r["best_return"] for r in groups.get((env, "ppo", preset), [])}.get(run["seed"])
+    return round(1 - (best - run["ms_threshold"]) / abs(best), 2) if best else None
+
+
+def factor_runs(groups, env, preset="standard"):
+    """{factor: its fixed-threshold PPO_MS runs on env}, factors ascending."""
+    out = {}
+    for (e, _, p), g in groups.items():
+        for r in g if (e, p) == (env, preset) else []:
+            if factor_of(r, groups) is not None:
+                out.setdefault(factor_of(r, groups), []).append(r)
+    return dict(sorted(out.items()))
+
+
+def picked_factor(groups, env, preset="standard"):
+    """The declared pick (README): the factor with the highest mean AUC over its runs; a tie (within TIE)
+    goes to the larger factor. None with fewer than two factors."""
+    means = {f: np.mean([r["auc"] for r in rs]) for f, rs in factor_runs(groups, env, preset).items()}
+    if len(means) < 2:
+        return None
+    top = max(means.values())
+    return max(f for f, m in means.items() if m >= top - TIE)
+
+
+def factor_table(groups, seeds):
+    """Fig. 3's numbers: per env, PPO and each factor's means over seeds, MS's activation steps, the pick."""
+    rows = []
+    for env, _, preset in [k for k in groups if k[1] == "ppo"]:
+        by_factor = factor_runs(groups, env, preset)
+        if not any(r["exp_name"] != "ppo_ms" for rs in by_factor.values() for r in rs):
+            continue  # no sweep or picked-factor runs: the plain PPO_MS study
+        pick, ppo = picked_factor(groups, env, preset), groups[(env, "ppo", preset)]
+        for factor, rs in [(None, ppo), *by_factor.items()]:
+            means = [fmt(np.mean([r[s] for r in scored(rs, s)]) if scored(rs, s) else None)
+                     for s in ("final_avg_return", "auc", "test_mean")]
+            steps = ", ".join(f"s{r['seed']}: {r['ms_active_from_step'] or 'never'}" for r in rs)
+            what = "PPO" if factor is None else f"{factor:.2f}" + (" (picked)" if factor == pick else "")
+            seed_list = seeds((env, "ppo", preset), None) if factor is None else str(len(rs))
+            rows.append(f"| {env} | {what} | {seed_list} | {' | '.join(means)} | "
+                        f"{'' if factor is None else steps} |")
+    if not rows:
+        return []
+    return ["Eq. 5.1's factor of each PPO_MS run, from its threshold and the best return of the PPO run of "
+            "its seed. The pick (declared in the README before the runs): per env, the highest mean AUC over "
+            "the factors, a tie to the larger factor. Means over seeds; descriptive.", "",
+            *header("env", "factor", "seeds", "final training return", "AUC", "noisy test",
+                    "MS active from step"), *rows]
+
+
 def questions_table(groups, envs, seeds):
     lines = ["mixture vs selected (Eq. 4.3's reading), fixed vs dynamic threshold, default vs weak PPO base. "
              "*: over the seeds where MS activated.", "",
@@ -716,7 +823,7 @@ def questions_table(groups, envs, seeds):
     for key, g in groups.items():
         if key[0] not in envs or key[1] not in NAMES or key[2] != "standard" or not g:
             continue
-        x, tests = ([r[s] for r in scored(g, s)] for s in PRIMARY)
+        x, tests = ([r[s] for r in scored(g, s)] for s in ("final_avg_return", "test_mean"))
         active = [r for r in g if key[1].startswith("ppo_ms") and r["ms_active_from_step"] is not None]
         shares = [f"{100 * np.mean([r[k] for r in active]):.2f}%" if active else "n/a"
                   for k in ("ms_sample_fraction", "ms_clip_share")]
@@ -798,10 +905,11 @@ def draw_curves(ax, members, key):
         ax.text(0.5, 0.5, f"no {key} logged", ha="center", transform=ax.transAxes)
 
 
-def draw_violins(ax, members):
+def draw_violins(ax, members, test="eval"):
     """Per method a violin of every episode of every agent, and over it a dot per agent: its mean (the
-    unit)."""
-    data = [(lab, [x for r in g for x in r["eval_returns"]], [r["test_mean"] for r in scored(g, "test_mean")])
+    unit). test eval_best: the early-stopped agents'."""
+    score = {"eval": "test_mean", "eval_best": "test_best_mean"}[test]
+    data = [(lab, [x for r in g for x in r[f"{test}_returns"]], [r[score] for r in scored(g, score)])
             for lab, g in members]
     data = [d for d in data if d[1]]
     if data:
@@ -811,8 +919,9 @@ def draw_violins(ax, members):
         ax.set_xticks(range(1, len(data) + 1), [lab for lab, _, _ in data], rotation=20)
 
 
-def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: True):
-    """One column per env; one row per progress.csv column in keys, or noisy-test violins for key None."""
+def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: True, test="eval"):
+    """One column per env; one row per progress.csv column in keys, or noisy-test violins for key None (test
+    eval_best: the early-stopped agents')."""
     envs = sorted({env for (env, name, _), g in groups.items() if which(name) and g})
     if not envs:
         return
@@ -821,7 +930,7 @@ def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: 
     for row, key, ylabel in zip(axes, keys, ylabels):
         for ax, env in zip(row, envs):
             members = [(label(n, p), g) for (e, n, p), g in groups.items() if e == env and which(n) and g]
-            draw_curves(ax, members, key) if key else draw_violins(ax, members)
+            draw_curves(ax, members, key) if key else draw_violins(ax, members, test)
             ax.set_title(env, pad=10)  # above the activation ticks on the top edge
             ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
@@ -837,8 +946,9 @@ def plot_profiles(groups, path):
     names = [n for n in NAMES if envs and normalisable(groups, n) == envs]
     if not names:
         return
-    fig, axes = pyplot().subplots(1, len(SCORES), figsize=(5.5 * len(SCORES), 4))
-    for ax, score in zip(axes, SCORES):
+    measured = scores_in(groups)
+    fig, axes = pyplot().subplots(1, len(measured), figsize=(5.5 * len(measured), 4))
+    for ax, score in zip(axes, measured):
         scores = {NAMES[n]: matrix(groups, [(e, n, "standard") for e in envs], score, normalise=True)
                   for n in names}
         values = np.concatenate([x.ravel() for x in scores.values()])
@@ -857,24 +967,77 @@ def plot_profiles(groups, path):
 
 
 def plot_sweep(groups, path):
-    sweep = {(env, float(name[len("ppo_ms_f"):])): [r["final_avg_return"] for r in
-                                                   scored(g, "final_avg_return")]
-             for (env, name, _), g in groups.items() if name.startswith("ppo_ms_f")}
-    if not any(sweep.values()):
+    """Fig. 3: per env (columns) the final training return, the AUC, the noisy-test mean and MS's activation
+    step against the factor: a dot per run, the mean over seeds as a line, PPO's min-max over seeds as a band
+    and its mean dashed, the pick as a vertical line."""
+    envs = sorted({(e, p) for e, n, p in groups if n == "ppo" and len(factor_runs(groups, e, p)) > 1})
+    if not envs:
         return
-    fig, ax = pyplot().subplots(figsize=(6, 3.6))
-    for env in sorted({e for e, _ in sweep}):
-        points = sorted((f, np.mean(x)) for (e, f), x in sweep.items() if e == env and x)
-        ax.plot([f for f, _ in points], [v for _, v in points], marker="o", label=env)
-    ax.set(xlabel="threshold factor (Eq. 5.1)", ylabel="final average return (mean over seeds)",
-           title="Threshold sweep (Fig. 3)")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    rows = ("final_avg_return", "auc", "test_mean", "ms_active_from_step")
+    fig, axes = pyplot().subplots(len(rows), len(envs), figsize=(4.8 * len(envs), 2.7 * len(rows)),
+                                  squeeze=False, sharex="col")
+    for col, (env, preset) in enumerate(envs):
+        by_factor, ppo = factor_runs(groups, env, preset), groups[(env, "ppo", preset)]
+        budget = max(r.get("total_timesteps") or r["global_step"] for rs in by_factor.values() for r in rs)
+        for ax, key in zip(axes[:, col], rows):
+            never = key == "ms_active_from_step"  # a run where MS never activated: a cross at the budget
+            values = {f: [r[key] for r in scored(rs, key)] for f, rs in by_factor.items()}
+            for f, v in values.items():
+                ax.scatter([f] * len(v), v, s=12, color="C0", alpha=0.7, zorder=3)
+            gone = {f: sum(r[key] is None for r in rs) for f, rs in by_factor.items()} if never else {}
+            for k, f in enumerate(f for f, n in gone.items() if n):
+                ax.scatter([f] * gone[f], [budget] * gone[f], marker="x", color="C3", zorder=4,
+                           label=None if k else f"MS never active (at the budget, {budget:,})")
+            points = [(f, np.mean(v)) for f, v in values.items() if v]
+            ax.plot(*zip(*points), color="C0", label="mean over seeds" + (" where active" if never else ""))
+            base = [r[key] for r in scored(ppo, key)] if not never else []
+            if base:
+                ax.axhspan(min(base), max(base), color="0.5", alpha=0.2, label=f"PPO, {len(base)} seeds")
+                ax.axhline(np.mean(base), color="0.3", linestyle="--", linewidth=0.8)
+            pick = picked_factor(groups, env, preset)
+            ax.axvline(pick, color="C2", linestyle=":", label=f"picked: {pick:.2f}")
+            ax.set_ylabel("MS active from step" if never else SHORT[key])
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6)
+        axes[0, col].set_title(env if preset == "standard" else f"{env} ({preset})")
+        axes[-1, col].set_xlabel("threshold factor (Eq. 5.1)")
+    fig.suptitle("Threshold factor (Fig. 3): one dot per run; band: PPO's min-max over seeds, dashed its "
+                 "mean;\nthe pick: the best mean AUC", fontsize=10)
     save(fig, path)
 
 
-def draw_figures(runs, out_dir):
-    groups, paper = groups_of(runs), lambda n: n in PAPER_METHODS
+def budget_label(runs, what):
+    """what, with the runs' budget and code version: the Fig. 7 curves come from different studies."""
+    budgets = "/".join(f"{b / 1e6:g}M" for b in sorted({r["total_timesteps"] for r in runs}))
+    return f"{what}, {budgets} steps, ppo_ms.py {'/'.join(v[:8] for v in code_versions(runs))}"
+
+
+def plot_baseline(groups, baseline, path):
+    """Fig. 7: the study's PPO of each non-standard preset beside the baseline study's standard PPO."""
+    envs = sorted({e for (e, n, p), g in groups.items() if n == "ppo" and p != "standard" and g
+                   and baseline.get((e, "ppo", "standard"))})
+    if not envs:
+        return
+    fig, axes = pyplot().subplots(1, len(envs), figsize=(max(7.0, 4.5 * len(envs)), 3.8), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        members = [(budget_label(g, label("ppo", p)), g) for (e, n, p), g in groups.items()
+                   if (e, n) == (env, "ppo") and p != "standard" and g]
+        members.append((budget_label(baseline[(env, "ppo", "standard")], "PPO (standard), baseline study"),
+                        baseline[(env, "ppo", "standard")]))
+        draw_curves(ax, members, "episodic_return")
+        ax.set_title(env)
+        ax.set_ylabel("episodic return")
+        ax.grid(alpha=0.3)
+    fig.suptitle("Fig. 7: PPO with the greedy std schedule beside the standard one (two studies: their "
+                 "budgets and code versions in the legend)\nline: mean over seeds; band: min-max; dashed: "
+                 "the std schedule's steps", fontsize=10)
+    save(fig, path)
+
+
+def draw_figures(runs, out_dir, primary="ppo_ms", baseline=()):
+    """Every figure of a study into out_dir; baseline: another study's runs, whose standard PPO Fig. 7 draws
+    beside this study's PPO of another preset."""
+    groups, paper = groups_of(runs), lambda n: n in PAPER_METHODS or n == primary
     path = lambda name: os.path.join(out_dir, name)
     band = ("line: mean over seeds; band: min-max over seeds; ticks on the top edge and shading: each seed's "
             "MS activation and their range; dashed: the std schedule's steps")
@@ -883,17 +1046,24 @@ def draw_figures(runs, out_dir):
     plot_per_env(groups, path("violins.png"), "Noisy test of the trained agents, MS dropped, mean action "
                  "(Fig. 5)\nviolins: every episode of every agent; dots: each agent's mean (the tables' "
                  "unit)",
-                 ["episode return"], which=lambda n: n in PAPER_METHODS or n in UNPAIRED)
+                 ["episode return"], which=lambda n: paper(n) or n in UNPAIRED)
+    if any(r["test_best_mean"] is not None for r in runs):
+        plot_per_env(groups, path("violins_best.png"), "Noisy test of the early-stopped agents "
+                     "(agent_best.pt: the agent at its run's best training episode)\nviolins: every "
+                     "episode of every agent; dots: each agent's mean", ["episode return"], which=paper,
+                     test="eval_best")
     plot_per_env(groups, path("penalty.png"), "Penalty of Eq. 4.5 (Fig. 6); below: its std-free part, the "
                  f"mean squared gap to the behaviour policy's mean\n{band}", ["L^E, mean squared error",
                                                                       "mean squared gap"],
-                 ["penalty", "penalty_mean_gap"], lambda n: n == "ppo_ms")
+                 ["penalty", "penalty_mean_gap"], lambda n: n == primary)
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
     plot_per_env({k: g for k, g in groups.items() if k[0] in question_envs and k[2] == "standard"},
                  path("questions.png"), "The study's questions\n" + band, ["episodic return"],
                  ["episodic_return"], lambda n: n in NAMES)
     plot_profiles(groups, path("profile.png"))
     plot_sweep(groups, path("sweep.png"))
+    if baseline:
+        plot_baseline(groups, groups_of(baseline), path("greedy_vs_standard.png"))
 
 
 # ----------------------------------------------------------------------------- report
@@ -944,6 +1114,12 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
              score_table(groups, "auc", seeds), False),
             ("Table 3: noisy test, one value per agent (its mean over episodes)",
              noise_line(runs) + score_table(groups, "test_mean", seeds), False)]
+    if "test_best_mean" in scores_in(groups):
+        out += [("Noisy test of the early-stopped agents (agent_best.pt), one value per agent",
+                 noise_line(runs, "eval_best") + score_table(groups, "test_best_mean", seeds), False),
+                ("Early stopping and MS on the noisy test", early_stopping_table(groups), True)]
+    out.append(("Threshold factor (Fig. 3): each factor's runs and the pick", factor_table(groups, seeds),
+                True))
     for name, preset in variants:
         what, base = names_of(name, preset)
         how = "unpaired" if name in UNPAIRED else "paired by seed"
@@ -959,13 +1135,13 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
     return [part for part in out if part[1]]
 
 
-def write_report(runs, out_dir, unfinished=(), expect=(), figures=True, primary="ppo_ms"):
+def write_report(runs, out_dir, unfinished=(), expect=(), figures=True, primary="ppo_ms", baseline=()):
     """results.md (and, with figures, the figures) into out_dir; returns results.md's lines and its
     sections."""
     os.makedirs(out_dir, exist_ok=True)
     parts = sections(runs, list(unfinished), expect, primary)
     if figures:
-        draw_figures(runs, out_dir)
+        draw_figures(runs, out_dir, primary, baseline)
     lines = ["# Results", ""]
     for title, body, _ in parts:
         lines += ([f"## {title}", ""] if title else []) + body + [""]
@@ -1002,17 +1178,39 @@ def group_parser(command):
     return parser
 
 
+def pick_command(runs, a):
+    """pick-factor: the declared pick on the tuning runs, refused while a factor's runs are missing."""
+    groups = groups_of(runs)
+    by_factor = factor_runs(groups, a.env_id, a.preset)
+    expected = [round(float(f), 2) for f in (a.expect_factors or "").replace(",", " ").split()]
+    short = [f"{f:.2f} ({len(by_factor.get(f, []))} runs)" for f in sorted(set(expected) | set(by_factor))
+             if len(by_factor.get(f, [])) < (a.expect_seeds or 0) or f not in by_factor]
+    if short:
+        raise ReportError(f"factors of {a.env_id} ({a.preset}) in {a.runs} with fewer than "
+                          f"{a.expect_seeds or 1} finished runs: {', '.join(short)}")
+    factor = picked_factor(groups, a.env_id, a.preset)
+    if factor is None:
+        raise ReportError(f"fewer than two factors of {a.env_id} ({a.preset}) in {a.runs}: nothing to pick")
+    return f"{factor:.2f}"
+
+
 def point_command(argv):
-    """best-return and random-return: one number on stdout."""
+    """best-return, random-return and pick-factor: one number on stdout."""
     parser = group_parser(argv[0])
     parser.add_argument("--env-id", required=True)
     parser.add_argument("--seed", type=int, default=None if argv[0] == "best-return" else 0)
-    parser.add_argument("--expect-seeds", type=int, help="best-return only: refuse with fewer finished runs")
+    parser.add_argument("--expect-seeds", type=int,
+                        help="best-return, pick-factor: refuse with fewer finished runs (pick-factor: per "
+                        "factor)")
+    parser.add_argument("--expect-factors", metavar="LIST",
+                        help="pick-factor only: these factors, each with --expect-seeds runs, or refuse")
     parser.add_argument("--episodes", type=int, default=100, help="random-return only")
     a = parser.parse_args(argv[1:])
     if argv[0] == "random-return":
         return f"{random_return(a.env_id, a.episodes, a.seed):.2f}"
     runs = load_runs(a.runs)[0]
+    if argv[0] == "pick-factor":
+        return pick_command(runs, a)
     have = len({r["seed"] for r in runs if key_of(r) == (a.env_id, a.exp_name, a.preset)})
     if have < (a.expect_seeds or 0):
         raise ReportError(f"{have} of {a.expect_seeds} {a.exp_name} runs of {a.env_id} ({a.preset}) finished "
@@ -1071,7 +1269,7 @@ def filmstrip_command(argv):
 
 
 def report(runs_dir, out_dir, expect=(), readme=None, allow_mixed_versions=False, figures=True,
-           primary="ppo_ms", block="results"):
+           primary="ppo_ms", block="results", baseline=None):
     """One study's report: the runs folder's results.md (and figures) into out_dir, and with readme, the
     README's block between the markers named block. primary: the exp name whose pairs with PPO make the
     primary tests."""
@@ -1085,7 +1283,8 @@ def report(runs_dir, out_dir, expect=(), readme=None, allow_mixed_versions=False
     for name, why, log in not_finished(runs, unfinished):
         print(f"report.py: unfinished run {name} ({why}), log: {log}", file=sys.stderr)
     print("\n".join(version_lines(runs)))
-    lines, parts = write_report(runs, out_dir, unfinished, expect, figures, primary)
+    baseline = load_runs(baseline)[0] if baseline else ()
+    lines, parts = write_report(runs, out_dir, unfinished, expect, figures, primary, baseline)
     if readme:
         results_md = os.path.relpath(os.path.join(out_dir, "results.md"),
                                      os.path.dirname(os.path.abspath(readme)))
@@ -1106,7 +1305,10 @@ def report_command(argv):
     parser.add_argument("--allow-mixed-versions", action="store_true",
                         help="aggregate runs of different ppo_ms.py versions (code_sha256)")
     parser.add_argument("--primary", default="ppo_ms", metavar="EXP_NAME",
-                        help="the variant whose pairs with PPO make the primary tests (default ppo_ms)")
+                        help="the variant whose pairs with PPO make the primary tests (default ppo_ms; none: "
+                        "no primary tests, as for tuning seeds)")
+    parser.add_argument("--baseline", metavar="RUNS",
+                        help="another study's runs: Fig. 7 draws their standard PPO beside this one's")
     parser.add_argument("--no-figures", action="store_true", help="write results.md only")
     parser.add_argument("--readme-block", default="results", metavar="NAME",
                         help="with --readme: the block between <!-- NAME:begin --> and <!-- NAME:end -->")
@@ -1114,13 +1316,13 @@ def report_command(argv):
     if not all(e.split("=")[-1].isdigit() for e in a.expect_seeds):
         raise ReportError(f"--expect-seeds takes N or METHOD=N, not {' '.join(a.expect_seeds)}")
     report(a.runs, a.out, a.expect_seeds, a.readme, a.allow_mixed_versions, not a.no_figures, a.primary,
-           a.readme_block)
+           a.readme_block, a.baseline)
 
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     try:
-        if argv and argv[0] in ("best-return", "random-return"):
+        if argv and argv[0] in ("best-return", "random-return", "pick-factor"):
             print(point_command(argv))
         elif argv and argv[0] == "reference-returns":
             print(reference_command(argv))

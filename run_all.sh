@@ -42,6 +42,12 @@ RESULTS=${RESULTS:-results}
 RECORDS=${RECORDS:-}                 # a folder: each finished run's small records go to RECORDS/<run>/
 RECORD_AGENT=${RECORD_AGENT:-0}      # 1: the records also keep the trained agent, agent.pt (about 100 KB)
 EVAL_BEST=${EVAL_BEST:-0}            # 1: --save-best, and the noisy test of agent_best.pt too (eval_best.*)
+# a folder of the factor sweep's tuning records: PPO_MS runs as ppo_ms_tuned, with the factor report.py
+# picks there per env (refused until every one of TUNED_FACTORS has TUNED_SEEDS runs), instead of ppo_ms
+TUNED_FROM=${TUNED_FROM:-}
+TUNED_SEEDS=${TUNED_SEEDS:-3}
+TUNED_FACTORS=${TUNED_FACTORS:-"0.00 0.20 0.40 0.60 0.70 0.80 0.90 0.95"}
+PRIMARY=${PRIMARY:-$([ -n "$TUNED_FROM" ] && echo ppo_ms_tuned || echo ppo_ms)}  # report.py --primary
 EXTRA=${EXTRA:-}                     # flags added to every run
 WEAK="--num-steps 4000 --num-minibatches 1 --update-epochs 80 --gae-lambda 1.0 --no-norm-obs --no-norm-reward"
 case "$THRESHOLD_FROM" in
@@ -52,7 +58,8 @@ esac
 echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS'" \
      "SWEEP=$SWEEP QUESTIONS=$QUESTIONS THRESHOLD_FROM=$THRESHOLD_FROM DYNAMIC_SEEDS=$DYNAMIC_SEEDS" \
      "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' RECORD_AGENT=$RECORD_AGENT" \
-     "EVAL_BEST=$EVAL_BEST SEED_LIST='$(echo $SEED_LIST)' FACTORS='$FACTORS' EXTRA='$EXTRA'" >&2
+     "EVAL_BEST=$EVAL_BEST SEED_LIST='$(echo $SEED_LIST)' FACTORS='$FACTORS' TUNED_FROM='$TUNED_FROM'" \
+     "TUNED_SEEDS=$TUNED_SEEDS TUNED_FACTORS='$TUNED_FACTORS' PRIMARY=$PRIMARY EXTRA='$EXTRA'" >&2
 if [ "$EVAL_BEST" = 1 ] && [ "$EVAL_EPISODES" = 0 ]; then
   echo "error: EVAL_BEST=1 needs EVAL_EPISODES > 0" >&2; exit 2
 fi
@@ -75,8 +82,13 @@ job() {
   run+=" --exp-name $method --run-name $name --output-dir $OUT --eval-episodes $EVAL_EPISODES --no-progress"
   run+=" $EXTRA $*"
   if [ "$EVAL_BEST" = 1 ]; then run+=" --save-best"; fi
+  if [ "$method" = ppo_ms_tuned ]; then  # the factor, picked on the tuning records
+    threshold="f=\$($PY report.py pick-factor --runs $TUNED_FROM --env-id $env --preset $preset"
+    threshold+=" --expect-seeds $TUNED_SEEDS --expect-factors $(echo $TUNED_FACTORS | tr ' ' ,)"
+    threshold+=" 2> $OUT/$name.log) && "
+  fi
   if [ "$base" != - ]; then
-    threshold="t=\$($PY report.py best-return --runs $OUT --env-id $env --preset $preset --exp-name $base"
+    threshold+="t=\$($PY report.py best-return --runs $OUT --env-id $env --preset $preset --exp-name $base"
     if [ "$THRESHOLD_FROM" = seed ]; then threshold+=" --seed $seed"
     else threshold+=" --expect-seeds $SEEDS"; fi
     threshold+=" 2> $OUT/$name.log) && "
@@ -111,7 +123,8 @@ ppo_phase() {
 }
 ms_phase() {
   for preset in $PRESETS; do for env in $ENVS; do for seed in $SEED_LIST; do
-    job "$env" "$preset" "$seed" ppo_ms ppo
+    if [ -n "$TUNED_FROM" ]; then job "$env" "$preset" "$seed" ppo_ms_tuned ppo --ms-threshold-factor '$f'
+    else job "$env" "$preset" "$seed" ppo_ms ppo; fi
     if [ "$QUESTIONS" = 1 ] && [ "$env" = Hopper-v4 ]; then
       job "$env" "$preset" "$seed" ppo_ms_selected ppo --behavior-logprob selected
       job "$env" "$preset" "$seed" ppo_ms_dynamic - --ms-threshold-mode dynamic
@@ -129,7 +142,7 @@ ms_phase() {
     job "$env" "$preset" "$seed" ppo_ms_dynamic - --ms-threshold-mode dynamic
   done; done; done
 }
-report=("$PY" report.py --runs "$OUT" --out "$RESULTS" --expect-seeds "$SEEDS")
+report=("$PY" report.py --runs "$OUT" --out "$RESULTS" --expect-seeds "$SEEDS" --primary "$PRIMARY")
 if [ "$DYNAMIC_SEEDS" -gt 0 ]; then report+=(--expect-seeds "ppo_ms_dynamic=$DYNAMIC_SEEDS"); fi
 
 if [ "${DRY_RUN:-0}" = 1 ]; then

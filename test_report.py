@@ -109,7 +109,7 @@ def test_run_all_dry_run_prints_the_grid_and_starts_nothing(tmp_path):
     with_threshold = [c for c in runs if "--exp-name ppo_ms" in c and "dynamic" not in c]
     assert all("best-return" in c and "&& " in c and c.count("--ppo-best-return $t") == 1
                for c in with_threshold)
-    assert commands[-1].endswith(f"--out {tmp_path / 'results'} --expect-seeds 2")
+    assert commands[-1].endswith(f"--out {tmp_path / 'results'} --expect-seeds 2 --primary ppo_ms")
     assert not (tmp_path / "runs").exists()
 
 
@@ -805,3 +805,135 @@ def test_dynamic_threshold_rows_are_unpaired(tmp_path):
     assert cell_interval(cells[3])[0] == pytest.approx(observed, abs=0.005)
     exact = np.mean(np.abs(every) >= abs(observed) - 1e-9)
     assert 0.2 < exact < 0.8 and float(cells[4]) == pytest.approx(exact, abs=0.004)  # Ant's spread dominates
+
+
+# ----------------------------------------------------------------------------- the factor and greedy studies
+def eq_5_1(best, factor):
+    return best - (1 - factor) * abs(best)
+
+
+def factor_study(root, hopper_aucs, walker_aucs):
+    """Tuning seeds 101 and 102 of PPO and PPO_MS at four factors (0.8 as plain ppo_ms, as run_all.sh names
+    it); each PPO_MS run's threshold is Eq. 5.1 on the best return of its seed's PPO run, and its AUC (the
+    mean of [a, a, a]) is given per factor. BipedalWalker's PPO has a negative best return."""
+    bests = {"Hopper-v4": (200.0, 300.0), "BipedalWalker-v3": (-50.0, -80.0)}
+    for env, aucs in (("Hopper-v4", hopper_aucs), ("BipedalWalker-v3", walker_aucs)):
+        for seed, best in zip((101, 102), bests[env]):
+            write_fake_run(root, env, "ppo", seed, best, [best, best - 60.0, best - 50.0], [best],
+                           ms_threshold=None, ms_active_from_step=None)
+            for factor, auc in aucs.items():
+                name = "ppo_ms" if factor == 0.8 else f"ppo_ms_f{factor:.2f}"
+                write_fake_run(root, env, name, seed, auc, [auc] * 3, [auc],
+                               ms_threshold=eq_5_1(best, factor),
+                               ms_active_from_step=None if factor == 0.9 else 500)
+
+
+def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie_to_the_larger(tmp_path):
+    root = tmp_path / "runs"
+    factor_study(root, {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
+                 {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0})
+    runs, _ = report.load_runs(str(root))
+    groups = report.groups_of(runs)
+    for r in runs:  # the factor comes back from the threshold alone, with a negative best return too
+        expected = {"ppo": None, "ppo_ms": 0.8}.get(r["exp_name"], None)
+        if r["exp_name"].startswith("ppo_ms_f"):
+            expected = float(r["exp_name"][len("ppo_ms_f"):])
+        assert report.factor_of(r, groups) == expected, r["name"]
+    pick = [run_report("pick-factor", "--runs", str(root), "--env-id", env, "--expect-seeds", "2",
+                       "--expect-factors", "0.2,0.5,0.8,0.9") for env in ("Hopper-v4", "BipedalWalker-v3")]
+    assert [p.stdout for p in pick] == ["0.80\n", "0.20\n"] and {p.returncode for p in pick} == {0}
+    lines = report_of(root, tmp_path / "out")
+    table = "## Threshold factor (Fig. 3): each factor's runs and the pick"
+    assert row(lines, "Hopper-v4", "0.80 (picked)", table)[4:7] == ["30.0", "30.0", "30.0"]
+    assert row(lines, "Hopper-v4", "0.50", table)[7] == "s101: 500, s102: 500"
+    assert row(lines, "Hopper-v4", "0.90", table)[7] == "s101: never, s102: never"
+    assert row(lines, "BipedalWalker-v3", "0.20 (picked)", table)[3] == "2"
+    assert sum("(picked)" in line for line in section(lines, table)) == 2
+    for flags, words in ((["--expect-seeds", "3"], "fewer than 3 finished runs: 0.20 (2 runs)"),
+                         (["--expect-factors", "0.2 0.6"], "0.60 (0 runs)")):
+        refused = run_report("pick-factor", "--runs", str(root), "--env-id", "Hopper-v4", *flags)
+        assert refused.returncode == 2 and words in refused.stderr and len(refused.stderr.splitlines()) == 1
+
+
+def test_run_all_tuned_from_runs_the_picked_factor_instead_of_plain_ppo_ms(tmp_path):
+    r = run_all(tmp_path, DRY_RUN="1", SEEDS="2", ENVS="Hopper-v4 BipedalWalker-v3", TUNED_FROM="tune")
+    assert r.returncode == 0, r.stderr
+    runs = [c for c in r.stdout.splitlines() if "ppo_ms.py" in c]
+    tuned = [c for c in runs if "--exp-name ppo_ms_tuned " in c]
+    assert len(runs) == 8 and len(tuned) == 4 and not any("--exp-name ppo_ms " in c for c in runs)
+    for c in tuned:
+        env = re.search(r"--env-id (\S+)", c).group(1)
+        assert (f"f=$({sys.executable} report.py pick-factor --runs tune --env-id {env} --preset standard "
+                "--expect-seeds 3 --expect-factors 0.00,0.20,0.40,0.60,0.70,0.80,0.90,0.95 2> ") in c
+        assert c.count("--ms-threshold-factor $f") == 1 and c.count("--ppo-best-return $t") == 1
+        assert c.index("pick-factor") < c.index("best-return") < c.index("ppo_ms.py")
+    assert r.stdout.splitlines()[-1].endswith("--expect-seeds 2 --primary ppo_ms_tuned")
+
+
+def write_early_stopped_test(run_dir, returns):
+    (run_dir / "eval_best.csv").write_text("episode,return,length\n" + "".join(
+        f"{k},{x!r},10\n" for k, x in enumerate(returns)))
+    (run_dir / "eval_best.json").write_text(json.dumps({"noise": "mixed", "episodes": len(returns),
+                                                        "mean": float(np.mean(returns))}))
+
+
+def test_the_early_stopped_test_is_a_third_primary_holm_over_three(tmp_path):
+    root = tmp_path / "runs"
+    ppo, gain, test_gain, offset = constructed_study(root)
+    lines = report_of(root, tmp_path / "plain")
+    assert "Holm over the 2 primary tests" in " ".join(section(lines, PRIMARY))
+    assert not any("early-stopped" in line for line in lines)
+    best_gain = {"Hopper-v4": [40.0, 90.0, 60.0, 10.0, 70.0, 30.0],
+                 "Ant-v4": [5.0, 20.0, 15.0, 10.0, 25.0, 30.0]}
+    early = {}  # the early-stopped agent's test: PPO's + 100; PPO_MS's above PPO's by best_gain
+    for env in ppo:
+        for seed, x in enumerate(ppo[env], start=1):
+            early[env, "ppo", seed] = x + offset[env] + 100.0
+            early[env, "ppo_ms", seed] = early[env, "ppo", seed] + best_gain[env][seed - 1]
+    for (env, method, seed), x in early.items():
+        write_early_stopped_test(root / f"{env}__{method}__standard__s{seed}", [x - 1.0, x + 1.0])
+    lines = report_of(root, tmp_path / "out")
+    random = report.RANDOM_RETURN
+    d = {"final": [np.array(gain[e]) / (np.mean(ppo[e]) - random[e]) for e in ppo],
+         "test": [np.array(test_gain[e]) / (np.mean(ppo[e]) + offset[e] - random[e]) for e in ppo],
+         "best": [np.array(best_gain[e]) / (np.mean(ppo[e]) + offset[e] + 100.0 - random[e]) for e in ppo]}
+    p = {s: sign_flip_by_enumeration(np.concatenate(x)) for s, x in d.items()}
+    order = sorted(p, key=p.get)  # Holm over three, by hand
+    holm, running = {}, 0.0
+    for rank, s in enumerate(order):
+        running = holm[s] = max(running, min(1.0, (3 - rank) * p[s]))
+    assert "Holm over the 3 primary tests" in " ".join(section(lines, PRIMARY))
+    for score, name in (("final", "final average training return"), ("test", "noisy-test mean"),
+                        ("best", "early-stopped agent's noisy-test mean")):
+        cells = row(lines, name, "primary", PRIMARY)
+        assert cells[6] == report.fmt_p(p[score]) and cells[7] == report.fmt_p(holm[score])
+    assert p["best"] < 0.05 and holm["best"] != p["best"]
+    table = "## Early stopping and MS on the noisy test"
+    hopper = row(lines, "Hopper-v4", f"{np.mean(ppo['Hopper-v4']) + 1000.0:.1f}", table)
+    ms_best = 100.0 + np.mean(best_gain["Hopper-v4"])
+    assert hopper[3] == "+100.0 (6 of 6)" and hopper[5] == f"{ms_best:+.1f} (6 of 6)"
+    assert hopper[4] == f"{np.mean(test_gain['Hopper-v4']):+.1f} (4 of 6)"
+    early_table = "## Noisy test of the early-stopped agents (agent_best.pt), one value per agent"
+    assert row(lines, "Hopper-v4", "PPO", early_table)[4] == f"{np.mean(ppo['Hopper-v4']) + 1100.0:.1f}"
+
+
+def test_fig_3_fig_7_and_the_early_stopped_violins_are_drawn(tmp_path):
+    factor_study(tmp_path / "tune", {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
+                 {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0})
+    (tmp_path / "tune_out").mkdir()
+    report.draw_figures(report.load_runs(str(tmp_path / "tune"))[0], str(tmp_path / "tune_out"))
+    greedy, standard = tmp_path / "greedy", tmp_path / "standard"
+    fake_group(greedy, "Hopper-v4", "ppo", [100.0, 200.0], preset="greedy", total_timesteps=1500000)
+    fake_group(greedy, "Hopper-v4", "ppo_ms", [150.0, 250.0], preset="greedy", total_timesteps=1500000)
+    for run_dir in greedy.iterdir():
+        write_early_stopped_test(run_dir, [300.0, 310.0])
+    fake_group(standard, "Hopper-v4", "ppo", [100.0, 150.0], total_timesteps=1000000, code_sha256="0ther")
+    (tmp_path / "greedy_out").mkdir()
+    report.draw_figures(report.load_runs(str(greedy))[0], str(tmp_path / "greedy_out"),
+                        baseline=report.load_runs(str(standard))[0])
+    assert (tmp_path / "tune_out" / "sweep.png").stat().st_size > 20000
+    assert not (tmp_path / "tune_out" / "violins_best.png").exists()
+    for name in ("greedy_vs_standard.png", "violins_best.png", "curves.png"):
+        assert (tmp_path / "greedy_out" / name).stat().st_size > 10000
+    assert not (tmp_path / "greedy_out" / "sweep.png").exists()
+    assert report.budget_label(report.load_runs(str(standard))[0], "PPO") == "PPO, 1M steps, ppo_ms.py 0ther"
