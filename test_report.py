@@ -823,7 +823,7 @@ def factor_study(root, hopper_aucs, walker_aucs):
                            ms_threshold=None, ms_active_from_step=None)
             for factor, auc in aucs.items():
                 name = "ppo_ms" if factor == 0.8 else f"ppo_ms_f{factor:.2f}"
-                write_fake_run(root, env, name, seed, auc, [auc] * 3, [auc],
+                write_fake_run(root, env, name, seed, 100.0 - auc, [auc] * 3, [auc],  # final: not the AUC
                                ms_threshold=eq_5_1(best, factor),
                                ms_active_from_step=None if factor == 0.9 else 500)
 
@@ -844,7 +844,7 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     assert [p.stdout for p in pick] == ["0.80\n", "0.20\n"] and {p.returncode for p in pick} == {0}
     lines = report_of(root, tmp_path / "out")
     table = "## Threshold factor (Fig. 3): each factor's runs and the pick"
-    assert row(lines, "Hopper-v4", "0.80 (picked)", table)[4:7] == ["30.0", "30.0", "30.0"]
+    assert row(lines, "Hopper-v4", "0.80 (picked)", table)[4:7] == ["70.0", "30.0", "30.0"]
     assert row(lines, "Hopper-v4", "0.50", table)[7] == "s101: 500, s102: 500"
     assert row(lines, "Hopper-v4", "0.90", table)[7] == "s101: never, s102: never"
     assert row(lines, "BipedalWalker-v3", "0.20 (picked)", table)[3] == "2"
