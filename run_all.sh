@@ -142,7 +142,7 @@ ms_phase() {
     job "$env" "$preset" "$seed" ppo_ms_dynamic - --ms-threshold-mode dynamic
   done; done; done
 }
-report=("$PY" report.py --runs "$OUT" --out "$RESULTS" --expect-seeds "$SEEDS" --primary "$PRIMARY")
+report=("$PY" report.py --runs "$OUT" --out "$RESULTS" --primary "$PRIMARY" --expect-seeds "$SEEDS")
 if [ "$DYNAMIC_SEEDS" -gt 0 ]; then report+=(--expect-seeds "ppo_ms_dynamic=$DYNAMIC_SEEDS"); fi
 
 if [ "${DRY_RUN:-0}" = 1 ]; then

@@ -109,7 +109,7 @@ def test_run_all_dry_run_prints_the_grid_and_starts_nothing(tmp_path):
     with_threshold = [c for c in runs if "--exp-name ppo_ms" in c and "dynamic" not in c]
     assert all("best-return" in c and "&& " in c and c.count("--ppo-best-return $t") == 1
                for c in with_threshold)
-    assert commands[-1].endswith(f"--out {tmp_path / 'results'} --expect-seeds 2 --primary ppo_ms")
+    assert commands[-1].endswith(f"--out {tmp_path / 'results'} --primary ppo_ms --expect-seeds 2")
     assert not (tmp_path / "runs").exists()
 
 
@@ -780,8 +780,8 @@ def test_dynamic_threshold_rows_are_unpaired(tmp_path):
         fake_group(root, env, method, finals, offset=10.0)
     lines = report_of(root, tmp_path / "out")
     assert row(lines, "Hopper-v4", "PPO_MS dynamic", TABLE2)[8] == "not pairs"
-    dynamic = [l for score in report.SCORES.values() for l in section(lines, PER_ENV.format(
-        "PPO_MS dynamic", "unpaired", score))] + section(lines, SECONDARY)
+    dynamic = [l for score in ("final_avg_return", "auc", "test_mean") for l in section(lines, PER_ENV.format(
+        "PPO_MS dynamic", "unpaired", report.SCORES[score]))] + section(lines, SECONDARY)
     assert len(dynamic) > 20
     assert not any("minus PPO of the same seed" in line or "pairs above" in line for line in dynamic)
     # | env | seeds | PPO mean | difference of the means [95% CI] | p | Holm p | P, unpaired [95% CI] |
@@ -867,7 +867,7 @@ def test_run_all_tuned_from_runs_the_picked_factor_instead_of_plain_ppo_ms(tmp_p
                 "--expect-seeds 3 --expect-factors 0.00,0.20,0.40,0.60,0.70,0.80,0.90,0.95 2> ") in c
         assert c.count("--ms-threshold-factor $f") == 1 and c.count("--ppo-best-return $t") == 1
         assert c.index("pick-factor") < c.index("best-return") < c.index("ppo_ms.py")
-    assert r.stdout.splitlines()[-1].endswith("--expect-seeds 2 --primary ppo_ms_tuned")
+    assert r.stdout.splitlines()[-1].endswith("--primary ppo_ms_tuned --expect-seeds 2")
 
 
 def write_early_stopped_test(run_dir, returns):
