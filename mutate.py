@@ -1,5 +1,5 @@
-"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py or report.py and
-count the bugs the suite catches (a test fails) and the ones it misses.
+"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, report.py or
+run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python mutate.py            # every mutant
     python mutate.py --only 3 7                                 # some of them
@@ -7,7 +7,7 @@ count the bugs the suite catches (a test fails) and the ones it misses.
 
 Each mutant is a copy of the repository in a temporary folder with one line changed; the tests of
 that file run there with `pytest -x` (stop at the first failure): test_ppo_ms.py minus its slowest
-CLI tests for ppo_ms.py, test_report.py for report.py. A mutant whose line is not in its file
+CLI tests for ppo_ms.py, test_report.py for report.py and run_all.sh. A mutant whose line is not in its file
 exactly once is refused before anything runs.
 
 Left out, as they cannot change behaviour: the clip in act() (the mean action is a Tanh output,
@@ -155,9 +155,35 @@ MUTANTS = {"ppo_ms.py": [
      '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS, confidence_interval_size=0.5)'),
     ("the noisy test normalised by PPO's training mean", PPO_VALUES,
      '    x = values_of(groups, (env, "ppo", preset), "final_avg_return")'),
+    ("the factor pick's tie goes to the smaller factor",
+     "return max(f for f, m in means.items() if m >= top - TIE)",
+     "return min(f for f, m in means.items() if m >= top - TIE)"),
+    ("the factor pick reads the final return, not the AUC", 'means = {f: np.mean([r["auc"] for r in rs])',
+     'means = {f: np.mean([r["final_avg_return"] for r in rs])'),
+    ("Eq. 5.1 read back without |best| (wrong for a negative best return)",
+     'return round(1 - (best - run["ms_threshold"]) / abs(best), 2) if best else None',
+     'return round(run["ms_threshold"] / best, 2) if best else None'),
+    ("pick-factor accepts a missing factor",
+     "if len(by_factor.get(f, [])) < (a.expect_seeds or 0) or f not in by_factor]",
+     "if len(by_factor.get(f, [])) < (a.expect_seeds or 0)]"),
+    ("the early-stopped test is not a primary test",
+     'PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")',
+     'PRIMARY = ("final_avg_return", "test_mean")'),
+    ("the early-stopped test reads the final agent's eval files",
+     'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval_best")',
+     'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval")'),
+    ("the early-stopping table's PPO_MS columns swapped",
+     'cell(ms, base, "test_mean"), cell(ms, base, "test_best_mean")]',
+     'cell(ms, base, "test_best_mean"), cell(ms, base, "test_mean")]'),
+], "run_all.sh": [
+    ("TUNED_FROM runs ppo_ms_tuned without the picked factor",
+     """if [ -n "$TUNED_FROM" ]; then job "$env" "$preset" "$seed" ppo_ms_tuned ppo """
+     """--ms-threshold-factor '$f'""",
+     """if [ -n "$TUNED_FROM" ]; then job "$env" "$preset" "$seed" ppo_ms_tuned ppo"""),
 ]}
 SLOW = "not sigint and not through_the_cli and not end_to_end and not readme"
-TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "report.py": ["test_report.py"]}
+TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "report.py": ["test_report.py"],
+         "run_all.sh": ["test_report.py"]}
 FILES = ["ppo_ms.py", "test_ppo_ms.py", "report.py", "test_report.py", "run_all.sh", "README.md", "results"]
 
 
