@@ -1096,6 +1096,7 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
         "so they are not pairs and get unpaired statistics. The primary tests and the rule for every row: "
         "the README's \"The declared tests\"; per-env rows are descriptive.")]
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
+    tested = primary != "none"  # tuning seeds (--primary none): the README block is the factor table alone
     presets = sorted({k[2] for k in groups}, key=lambda p: (p != "standard", p))
     variants = [(n, p) for n in dict.fromkeys([primary, *NAMES]) for p in presets
                 if n != "ppo" and compared(groups, n, p)]
@@ -1124,8 +1125,8 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
         what, base = names_of(name, preset)
         how = "unpaired" if name in UNPAIRED else "paired by seed"
         out += [(f"Per env: {what} against {base}, {how}: {SCORES[s]}",
-                 per_env_table(groups, name, preset, s), True) for s in SCORES]
-    out += [("IQM over envs of normalised scores", aggregate_table(groups), True),
+                 per_env_table(groups, name, preset, s), tested) for s in SCORES]
+    out += [("IQM over envs of normalised scores", aggregate_table(groups), tested),
             ("Table 4: sampling and clipping shares (after MS activated; mean over the seeds where it did)",
              shares_table(groups, seeds), False),
             ("Pairing check: PPO_MS's progress.csv against PPO's of the same seed",

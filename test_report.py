@@ -849,6 +849,11 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     assert row(lines, "Hopper-v4", "0.90", table)[7] == "s101: never, s102: never"
     assert row(lines, "BipedalWalker-v3", "0.20 (picked)", table)[3] == "2"
     assert sum("(picked)" in line for line in section(lines, table)) == 2
+    runs, _ = report.load_runs(str(root))  # tuning seeds carry no test; their README block: the factor table
+    tuning, parts = report.write_report(runs, str(tmp_path / "t"), primary="none")
+    assert [title for title, _, shown in parts if shown] == ["", table[3:]]
+    assert any(line.startswith("## Primary") for line in lines)
+    assert not any(line.startswith("## Primary") for line in tuning)
     for flags, words in ((["--expect-seeds", "3"], "fewer than 3 finished runs: 0.20 (2 runs)"),
                          (["--expect-factors", "0.2 0.6"], "0.60 (0 runs)")):
         refused = run_report("pick-factor", "--runs", str(root), "--env-id", "Hopper-v4", *flags)
