@@ -833,6 +833,22 @@ def questions_table(groups, envs, seeds):
     return lines if len(lines) > 4 else []
 
 
+def agents_table(groups):
+    """The committed agents (agent.pt in a run's folder) per env and method, with the path of each."""
+    rows = []
+    for (env, name, preset), g in groups.items():
+        have = [r for r in g if os.path.exists(os.path.join(r["folder"], "agent.pt"))]
+        if have:
+            run = f"{env}__{name}__{preset}__s<seed>"
+            path = os.path.join(os.path.dirname(have[0]["folder"]), run, "agent.pt")
+            rows.append(f"| {env} | {label(name, preset)} | {seed_ranges(r['seed'] for r in have)} | "
+                        f"`{path}` |")
+    return ["Each agent with its observation normaliser (and, for PPO_MS, MS's weights). Its noisy test "
+            "re-runs with `python ppo_ms.py --eval-only --checkpoint PATH --eval-episodes N --output-dir "
+            "/tmp --run-name check` (N: the record's eval.json episodes), and gives its eval.csv again.", "",
+            *header("env", "method", "seeds", "path"), *rows] if rows else []
+
+
 def not_finished(runs, unfinished):
     """(name, why, log) of every run that did not finish its training or its noisy test."""
     return [(u["name"], u["reason"], u["log"] or "none") for u in unfinished] + [
@@ -1129,6 +1145,7 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
     out += [("IQM over envs of normalised scores", aggregate_table(groups), tested),
             ("Table 4: sampling and clipping shares (after MS activated; mean over the seeds where it did)",
              shares_table(groups, seeds), False),
+            ("The trained agents", agents_table(groups), True),
             ("Pairing check: PPO_MS's progress.csv against PPO's of the same seed",
              pairing_table(groups), False),
             ("The study's questions", questions_table(groups, question_envs, seeds) if question_envs else [],

@@ -942,3 +942,16 @@ def test_fig_3_fig_7_and_the_early_stopped_violins_are_drawn(tmp_path):
         assert (tmp_path / "greedy_out" / name).stat().st_size > 10000
     assert not (tmp_path / "greedy_out" / "sweep.png").exists()
     assert report.budget_label(report.load_runs(str(standard))[0], "PPO") == "PPO, 1M steps, ppo_ms.py 0ther"
+
+
+def test_the_trained_agents_table_lists_the_seeds_whose_folder_holds_agent_pt(tmp_path):
+    root = tmp_path / "runs"
+    fake_group(root, "Hopper-v4", "ppo", [1.0, 2.0, 3.0, 4.0])
+    fake_group(root, "Hopper-v4", "ppo_ms", [1.0, 2.0, 3.0, 4.0])
+    assert not any("trained agents" in line for line in report_of(root, tmp_path / "none"))
+    for seed in (1, 2, 4):
+        (root / f"Hopper-v4__ppo__standard__s{seed}" / "agent.pt").write_bytes(b"x")
+    table = section(report_of(root, tmp_path / "out"), "## The trained agents")
+    assert row(table, "Hopper-v4", "PPO") == ["", "Hopper-v4", "PPO", "1-2, 4",
+                                              f"`{root}/Hopper-v4__ppo__standard__s<seed>/agent.pt`", ""]
+    assert not any(line.startswith("| Hopper-v4 | PPO_MS |") for line in table)
