@@ -790,6 +790,12 @@ def picked_factor(groups, env, preset="standard"):
     return max(f for f, m in means.items() if m >= top - TIE)
 
 
+def pick_word(groups, env, preset):
+    """'picked' once every factor has as many runs as PPO on env, 'best so far' while the sweep fills up."""
+    runs = factor_runs(groups, env, preset).values()
+    return "picked" if all(len(rs) == len(groups[(env, "ppo", preset)]) for rs in runs) else "best so far"
+
+
 def factor_table(groups, seeds):
     """Fig. 3's numbers: per env, PPO and each factor's means over seeds, MS's activation steps, the pick."""
     rows = []
@@ -802,7 +808,8 @@ def factor_table(groups, seeds):
             means = [fmt(np.mean([r[s] for r in scored(rs, s)]) if scored(rs, s) else None)
                      for s in ("final_avg_return", "auc", "test_mean")]
             steps = ", ".join(f"s{r['seed']}: {r['ms_active_from_step'] or 'never'}" for r in rs)
-            what = "PPO" if factor is None else f"{factor:.2f}" + (" (picked)" if factor == pick else "")
+            word = f" ({pick_word(groups, env, preset)})" if factor == pick else ""
+            what = "PPO" if factor is None else f"{factor:.2f}{word}"
             seed_list = seeds((env, "ppo", preset), None) if factor is None else str(len(rs))
             rows.append(f"| {env} | {what} | {seed_list} | {' | '.join(means)} | "
                         f"{'' if factor is None else steps} |")
@@ -1011,7 +1018,7 @@ def plot_sweep(groups, path):
                 ax.axhspan(min(base), max(base), color="0.5", alpha=0.2, label=f"PPO, {len(base)} seeds")
                 ax.axhline(np.mean(base), color="0.3", linestyle="--", linewidth=0.8)
             pick = picked_factor(groups, env, preset)
-            ax.axvline(pick, color="C2", linestyle=":", label=f"picked: {pick:.2f}")
+            ax.axvline(pick, color="C2", linestyle=":", label=f"{pick_word(groups, env, preset)}: {pick:.2f}")
             ax.set_ylabel("MS active from step" if never else SHORT[key])
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
