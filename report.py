@@ -1024,8 +1024,10 @@ def plot_sweep(groups, path):
             ax.legend(fontsize=6)
         axes[0, col].set_title(env if preset == "standard" else f"{env} ({preset})")
         axes[-1, col].set_xlabel("threshold factor (Eq. 5.1)")
-    fig.suptitle("Threshold factor (Fig. 3): one dot per run; band: PPO's min-max over seeds, dashed its "
-                 "mean;\nthe pick: the best mean AUC", fontsize=10)
+    title = ("Threshold factor (Fig. 3): one dot per run; band: PPO's min-max over seeds, dashed its mean;\n"
+             "the pick: the best mean AUC")
+    fig.suptitle("\n".join(textwrap.fill(line, int(12 * 4.8 * len(envs))) for line in title.split("\n")),
+                 fontsize=10)
     save(fig, path)
 
 
