@@ -762,38 +762,39 @@ def early_stopping_table(groups):
 def factor_of(run, groups):
     """Eq. 5.1's factor of a fixed-threshold PPO_MS run (threshold = best - (1 - factor) |best|), from its
     threshold and the best return of the PPO run of its seed; None for other runs."""
-    env, name, preset = key_of(run)
+    name = run["exp_name"]
     fixed = name in ("ppo_ms", "ppo_ms_tuned") or name.startswith("ppo_ms_f")
     if not fixed or run.get("ms_threshold") is None:
         return None
-    best = {r["seed"]: r["best_return"] for r in groups.get((env, "ppo", preset), [])}.get(run["seed"])
+    base = groups.get(base_of(key_of(run)), [])
+    best = next((r["best_return"] for r in base if r["seed"] == run["seed"]), None)
     return round(1 - (best - run["ms_threshold"]) / abs(best), 2) if best else None
 
 
 def factor_runs(groups, env, preset="standard"):
     """{factor: its fixed-threshold PPO_MS runs on env}, factors ascending."""
     out = {}
-    for (e, _, p), g in groups.items():
-        for r in g if (e, p) == (env, preset) else []:
-            if factor_of(r, groups) is not None:
-                out.setdefault(factor_of(r, groups), []).append(r)
+    for r in (r for (e, _, p), g in groups.items() if (e, p) == (env, preset) for r in g):
+        factor = factor_of(r, groups)
+        if factor is not None:
+            out.setdefault(factor, []).append(r)
     return dict(sorted(out.items()))
 
 
-def picked_factor(groups, env, preset="standard"):
-    """The declared pick (README): the factor with the highest mean AUC over its runs; a tie (within TIE)
-    goes to the larger factor. None with fewer than two factors."""
-    means = {f: np.mean([r["auc"] for r in rs]) for f, rs in factor_runs(groups, env, preset).items()}
+def picked_factor(by_factor):
+    """The declared pick (README) among factor_runs' {factor: runs}: the factor with the highest mean AUC over
+    its runs; a tie (within TIE) goes to the larger factor. None with fewer than two factors."""
+    means = {f: np.mean([r["auc"] for r in rs]) for f, rs in by_factor.items()}
     if len(means) < 2:
         return None
     top = max(means.values())
     return max(f for f, m in means.items() if m >= top - TIE)
 
 
-def pick_word(groups, env, preset):
-    """'picked' once every factor has as many runs as PPO on env, 'best so far' while the sweep fills up."""
-    runs = factor_runs(groups, env, preset).values()
-    return "picked" if all(len(rs) == len(groups[(env, "ppo", preset)]) for rs in runs) else "best so far"
+def pick_word(by_factor, ppo):
+    """'picked' once every factor has as many runs as PPO (ppo: its runs), 'best so far' while the sweep
+    fills up."""
+    return "picked" if all(len(rs) == len(ppo) for rs in by_factor.values()) else "best so far"
 
 
 def factor_table(groups, seeds):
@@ -803,12 +804,12 @@ def factor_table(groups, seeds):
         by_factor = factor_runs(groups, env, preset)
         if not any(r["exp_name"] != "ppo_ms" for rs in by_factor.values() for r in rs):
             continue  # no sweep or picked-factor runs: the plain PPO_MS study
-        pick, ppo = picked_factor(groups, env, preset), groups[(env, "ppo", preset)]
+        pick, ppo = picked_factor(by_factor), groups[(env, "ppo", preset)]
         for factor, rs in [(None, ppo), *by_factor.items()]:
             means = [fmt(np.mean([r[s] for r in scored(rs, s)]) if scored(rs, s) else None)
                      for s in ("final_avg_return", "auc", "test_mean")]
             steps = ", ".join(f"s{r['seed']}: {r['ms_active_from_step'] or 'never'}" for r in rs)
-            word = f" ({pick_word(groups, env, preset)})" if factor == pick else ""
+            word = f" ({pick_word(by_factor, ppo)})" if factor == pick else ""
             what = "PPO" if factor is None else f"{factor:.2f}{word}"
             seed_list = seeds((env, "ppo", preset), None) if factor is None else str(len(rs))
             rows.append(f"| {env} | {what} | {seed_list} | {' | '.join(means)} | "
@@ -942,9 +943,16 @@ def draw_violins(ax, members, test="eval"):
         ax.set_xticks(range(1, len(data) + 1), [lab for lab, _, _ in data], rotation=20)
 
 
-def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: True, test="eval"):
+def suptitle(fig, title, width, fontsize=11):
+    """The figure's title; a line wider than the figure (one env) wraps, at about 12 characters an inch."""
+    fig.suptitle("\n".join(textwrap.fill(line, int(12 * width)) for line in title.split("\n")),
+                 fontsize=fontsize)
+
+
+def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: True, test="eval",
+                 name=lambda key, group: label(*key[1:])):
     """One column per env; one row per progress.csv column in keys, or noisy-test violins for key None (test
-    eval_best: the early-stopped agents')."""
+    eval_best: the early-stopped agents'); name: each group's legend label."""
     envs = sorted({env for (env, name, _), g in groups.items() if which(name) and g})
     if not envs:
         return
@@ -952,13 +960,12 @@ def plot_per_env(groups, path, title, ylabels, keys=(None,), which=lambda name: 
     fig, axes = pyplot().subplots(len(keys), len(envs), figsize=(width, 3.8 * len(keys)), squeeze=False)
     for row, key, ylabel in zip(axes, keys, ylabels):
         for ax, env in zip(row, envs):
-            members = [(label(n, p), g) for (e, n, p), g in groups.items() if e == env and which(n) and g]
+            members = [(name(k, g), g) for k, g in groups.items() if k[0] == env and which(k[1]) and g]
             draw_curves(ax, members, key) if key else draw_violins(ax, members, test)
             ax.set_title(env, pad=10)  # above the activation ticks on the top edge
             ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
-    # a title line wider than the figure (one env) wraps, at about 12 characters an inch
-    fig.suptitle("\n".join(textwrap.fill(line, int(12 * width)) for line in title.split("\n")), fontsize=11)
+    suptitle(fig, title, width)
     save(fig, path)
 
 
@@ -1001,6 +1008,7 @@ def plot_sweep(groups, path):
                                   squeeze=False, sharex="col")
     for col, (env, preset) in enumerate(envs):
         by_factor, ppo = factor_runs(groups, env, preset), groups[(env, "ppo", preset)]
+        pick, word = picked_factor(by_factor), pick_word(by_factor, ppo)
         budget = max(r.get("total_timesteps") or r["global_step"] for rs in by_factor.values() for r in rs)
         for ax, key in zip(axes[:, col], rows):
             never = key == "ms_active_from_step"  # a run where MS never activated: a cross at the budget
@@ -1017,8 +1025,7 @@ def plot_sweep(groups, path):
             if base:
                 ax.axhspan(min(base), max(base), color="0.5", alpha=0.2, label=f"PPO, {len(base)} seeds")
                 ax.axhline(np.mean(base), color="0.3", linestyle="--", linewidth=0.8)
-            pick = picked_factor(groups, env, preset)
-            ax.axvline(pick, color="C2", linestyle=":", label=f"{pick_word(groups, env, preset)}: {pick:.2f}")
+            ax.axvline(pick, color="C2", linestyle=":", label=f"{word}: {pick:.2f}")
             ax.set_ylabel("MS active from step" if never else SHORT[key])
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6)
@@ -1026,8 +1033,7 @@ def plot_sweep(groups, path):
         axes[-1, col].set_xlabel("threshold factor (Eq. 5.1)")
     title = ("Threshold factor (Fig. 3): one dot per run; band: PPO's min-max over seeds, dashed its mean;\n"
              "the pick: the best mean AUC")
-    fig.suptitle("\n".join(textwrap.fill(line, int(12 * 4.8 * len(envs))) for line in title.split("\n")),
-                 fontsize=10)
+    suptitle(fig, title, 4.8 * len(envs), fontsize=10)
     save(fig, path)
 
 
@@ -1038,25 +1044,18 @@ def budget_label(runs, what):
 
 
 def plot_baseline(groups, baseline, path):
-    """Fig. 7: the study's PPO of each non-standard preset beside the baseline study's standard PPO."""
-    envs = sorted({e for (e, n, p), g in groups.items() if n == "ppo" and p != "standard" and g
-                   and baseline.get((e, "ppo", "standard"))})
-    if not envs:
-        return
-    fig, axes = pyplot().subplots(1, len(envs), figsize=(max(7.0, 4.5 * len(envs)), 3.8), squeeze=False)
-    for ax, env in zip(axes[0], envs):
-        members = [(budget_label(g, label("ppo", p)), g) for (e, n, p), g in groups.items()
-                   if (e, n) == (env, "ppo") and p != "standard" and g]
-        members.append((budget_label(baseline[(env, "ppo", "standard")], "PPO (standard), baseline study"),
-                        baseline[(env, "ppo", "standard")]))
-        draw_curves(ax, members, "episodic_return")
-        ax.set_title(env)
-        ax.set_ylabel("episodic return")
-        ax.grid(alpha=0.3)
-    fig.suptitle("Fig. 7: PPO with the greedy std schedule beside the standard one (two studies: their "
-                 "budgets and code versions in the legend)\nline: mean over seeds; band: min-max; dashed: "
-                 "the std schedule's steps", fontsize=10)
-    save(fig, path)
+    """Fig. 7: the study's PPO of each non-standard preset beside the baseline study's standard PPO, on the
+    envs both have."""
+    standard = {k: g for k, g in baseline.items() if k[1:] == ("ppo", "standard") and g}
+    study = {k: g for k, g in groups.items() if k[1] == "ppo" and k[2] != "standard" and g
+             and (k[0], "ppo", "standard") in standard}
+    both = {**study, **{k: g for k, g in standard.items() if any(e == k[0] for e, _, _ in study)}}
+    named = lambda key, group: budget_label(group, label(*key[1:]) + ("" if key in study else ", baseline"))
+    if study:
+        plot_per_env(both, path, "Fig. 7: PPO with the greedy std schedule beside the standard one (two "
+                     "studies: their budgets and code versions in the legend)\nline: mean over seeds; band: "
+                     "min-max; dashed: the std schedule's steps", ["episodic return"], ["episodic_return"],
+                     name=named)
 
 
 def draw_figures(runs, out_dir, primary="ppo_ms", baseline=()):
@@ -1072,7 +1071,7 @@ def draw_figures(runs, out_dir, primary="ppo_ms", baseline=()):
                  "(Fig. 5)\nviolins: every episode of every agent; dots: each agent's mean (the tables' "
                  "unit)",
                  ["episode return"], which=lambda n: paper(n) or n in UNPAIRED)
-    if any(r["test_best_mean"] is not None for r in runs):
+    if "test_best_mean" in scores_in(groups):
         plot_per_env(groups, path("violins_best.png"), "Noisy test of the early-stopped agents "
                      "(agent_best.pt: the agent at its run's best training episode)\nviolins: every "
                      "episode of every agent; dots: each agent's mean", ["episode return"], which=paper,
@@ -1215,7 +1214,7 @@ def pick_command(runs, a):
     if short:
         raise ReportError(f"factors of {a.env_id} ({a.preset}) in {a.runs} with fewer than "
                           f"{a.expect_seeds or 1} finished runs: {', '.join(short)}")
-    factor = picked_factor(groups, a.env_id, a.preset)
+    factor = picked_factor(by_factor)
     if factor is None:
         raise ReportError(f"fewer than two factors of {a.env_id} ({a.preset}) in {a.runs}: nothing to pick")
     return f"{factor:.2f}"
