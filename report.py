@@ -1115,10 +1115,10 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
         f"mean action, MS dropped). Groups of {MIN_SEEDS}+ seeds: IQM and 95% stratified-bootstrap CI over "
         f"seeds (rliable, {BOOTSTRAP_REPS} resamples, seed {BOOTSTRAP_SEED}); smaller groups: the mean and "
         "each seed's value. Seeds: runs with the score, of those expected. A PPO_MS run with the fixed "
-        "threshold equals PPO's of its seed bit for bit until MS activates (the pairing check below tests "
-        "it): they are analysed as pairs. PPO_MS dynamic's runs share only their first iteration with PPO's, "
-        "so they are not pairs and get unpaired statistics. The primary tests and the rule for every row: "
-        "the README's \"The declared tests\"; per-env rows are descriptive.")]
+        "threshold equals PPO's of its seed bit for bit until MS activates (results.md's pairing check "
+        "tests it): they are analysed as pairs. PPO_MS dynamic's runs share only their first iteration "
+        "with PPO's, so they are not pairs and get unpaired statistics. The primary tests and the rule for "
+        "every row: the README's \"The declared tests\"; per-env rows are descriptive.")]
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
     tested = primary != "none"  # tuning seeds (--primary none): the README block is the factor table alone
     presets = sorted({k[2] for k in groups}, key=lambda p: (p != "standard", p))
