@@ -774,7 +774,8 @@ def factor_of(run, groups):
 def factor_runs(groups, env, preset="standard"):
     """{factor: its fixed-threshold PPO_MS runs on env}, factors ascending."""
     out = {}
-    for r in (r for (e, _, p), g in groups.items() if (e, p) == (env, preset) for r in g):
+    runs = [r for (e, _, p), g in groups.items() if (e, p) == (env, preset) for r in g]
+    for r in runs:
         factor = factor_of(r, groups)
         if factor is not None:
             out.setdefault(factor, []).append(r)

@@ -832,7 +832,6 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     root = tmp_path / "runs"
     factor_study(root, {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
                  {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0})
-    shutil.copytree(root, tmp_path / "runs_copy")
     runs, _ = report.load_runs(str(root))
     groups = report.groups_of(runs)
     for r in runs:  # the factor comes back from the threshold alone, with a negative best return too
@@ -850,12 +849,12 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     assert row(lines, "Hopper-v4", "0.90", table)[7] == "s101: never, s102: never"
     assert row(lines, "BipedalWalker-v3", "0.20 (picked)", table)[3] == "2"
     assert sum("(picked)" in line for line in section(lines, table)) == 2
-    shutil.rmtree(root / "Hopper-v4__ppo_ms_f0.20__standard__s102")  # a factor short of PPO's seeds
-    short = report_of(root, tmp_path / "short")
+    shutil.copytree(root, tmp_path / "short_runs")  # a factor short of PPO's seeds
+    shutil.rmtree(tmp_path / "short_runs" / "Hopper-v4__ppo_ms_f0.20__standard__s102")
+    short = report_of(tmp_path / "short_runs", tmp_path / "short")
     assert row(short, "Hopper-v4", "0.80 (best so far)", table)
     assert row(short, "BipedalWalker-v3", "0.20 (picked)", table)
-    shutil.copytree(tmp_path / "runs_copy", root, dirs_exist_ok=True)
-    runs, _ = report.load_runs(str(root))  # tuning seeds carry no test; their README block: the factor table
+    # tuning seeds carry no test; their README block: the factor table
     tuning, parts = report.write_report(runs, str(tmp_path / "t"), primary="none")
     assert [title for title, _, shown in parts if shown] == ["", table[3:]]
     assert any(line.startswith("## Primary") for line in lines)
