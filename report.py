@@ -676,7 +676,7 @@ def aggregate_table(groups):
              "and the seeds all of them have.", "",
              *header("method", "envs", "seeds per env",
                      *(f"IQM, {SHORT[s]} [95% CI]" for s in scores_in(groups)))]
-    for name in NAMES:
+    for name in dict.fromkeys([*NAMES, *sorted({k[1] for k in groups})]):  # every method of the study
         keys = fullest(groups, [(e, name, "standard") for e in normalisable(groups, name)])
         if len(keys) < 2:
             continue
@@ -685,7 +685,7 @@ def aggregate_table(groups):
         cells = [interval(*iqm_ci(v), digits=2) if len(v) >= MIN_SEEDS else
                  f"mean {fmt(np.mean(v) if len(v) else None, 2)} (n < {MIN_SEEDS})" for v in x]
         seeds = " / ".join(dict.fromkeys(str(len(v)) for v in x))
-        lines.append(f"| {NAMES[name]} | {', '.join(envs)} | {seeds} | {' | '.join(cells)} |")
+        lines.append(f"| {label(name, 'standard')} | {', '.join(envs)} | {seeds} | {' | '.join(cells)} |")
     return lines if len(lines) > 4 else []
 
 

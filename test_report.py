@@ -353,6 +353,17 @@ def test_aggregate_over_envs_normalises_by_ppo_and_random(tmp_path):
     assert row(lines, "HalfCheetah-v4", "1", PAIRED_FINAL)[5] == "1 of 1"
 
 
+def test_aggregate_over_envs_has_a_row_for_every_method_of_the_study(tmp_path):
+    for env in ("Hopper-v4", "Ant-v4"):  # the factor test's method: not one of report.NAMES
+        fake_group(tmp_path / "runs", env, "ppo", [100.0, 300.0])
+        fake_group(tmp_path / "runs", env, "ppo_ms_tuned", [200.0, 200.0])
+    fake_group(tmp_path / "runs", "Hopper-v4", "ppo_ms_f0.40", [200.0, 200.0])  # on one env: no average
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    tuned = row(lines, "PPO_MS picked factor", "Ant-v4, Hopper-v4", AGGREGATE)
+    assert tuned[3] == "2" and tuned[4] == "mean 1.00 (n < 5)"
+    assert not any(l.startswith("| PPO_MS factor 0.40 |") for l in section(lines, AGGREGATE))
+
+
 # ----------------------------------------------------------------------------- report.py: refusing, listing
 def test_mixed_code_versions_are_refused_unless_allowed(tmp_path):
     write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 1, 5.0, [5.0], [5.0], code_sha256="aaaa")
