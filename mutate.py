@@ -175,6 +175,9 @@ MUTANTS = {"ppo_ms.py": [
     ("the early-stopping table's PPO_MS columns swapped",
      'cell(ms, base, "test_mean"), cell(ms, base, "test_best_mean")]',
      'cell(ms, base, "test_best_mean"), cell(ms, base, "test_mean")]'),
+    ("the IQM over envs leaves out a method not in NAMES (the factor test's)",
+     "for name in dict.fromkeys([*NAMES, *sorted({k[1] for k in groups})]):  # every method of the study",
+     "for name in NAMES:"),
 ], "run_all.sh": [
     ("TUNED_FROM runs ppo_ms_tuned without the picked factor",
      """if [ -n "$TUNED_FROM" ]; then job "$env" "$preset" "$seed" ppo_ms_tuned ppo """
