@@ -1210,11 +1210,12 @@ def pick_command(runs, a):
     groups = groups_of(runs)
     by_factor = factor_runs(groups, a.env_id, a.preset)
     expected = [round(float(f), 2) for f in (a.expect_factors or "").replace(",", " ").split()]
+    need = a.expect_seeds or max([len(rs) for rs in by_factor.values()] + [1])  # else: the fullest factor's
     short = [f"{f:.2f} ({len(by_factor.get(f, []))} runs)" for f in sorted(set(expected) | set(by_factor))
-             if len(by_factor.get(f, [])) < (a.expect_seeds or 0) or f not in by_factor]
+             if len(by_factor.get(f, [])) < need]
     if short:
         raise ReportError(f"factors of {a.env_id} ({a.preset}) in {a.runs} with fewer than "
-                          f"{a.expect_seeds or 1} finished runs: {', '.join(short)}")
+                          f"{need} finished runs: {', '.join(short)}")
     factor = picked_factor(by_factor)
     if factor is None:
         raise ReportError(f"fewer than two factors of {a.env_id} ({a.preset}) in {a.runs}: nothing to pick")
@@ -1228,7 +1229,7 @@ def point_command(argv):
     parser.add_argument("--seed", type=int, default=None if argv[0] == "best-return" else 0)
     parser.add_argument("--expect-seeds", type=int,
                         help="best-return, pick-factor: refuse with fewer finished runs (pick-factor: per "
-                        "factor)")
+                        "factor; without it, every factor needs as many runs as the fullest one)")
     parser.add_argument("--expect-factors", metavar="LIST",
                         help="pick-factor only: these factors, each with --expect-seeds runs, or refuse")
     parser.add_argument("--episodes", type=int, default=100, help="random-return only")

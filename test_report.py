@@ -865,6 +865,9 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     short = report_of(tmp_path / "short_runs", tmp_path / "short")
     assert row(short, "Hopper-v4", "0.80 (best so far)", table)
     assert row(short, "BipedalWalker-v3", "0.20 (picked)", table)
+    unequal = run_report("pick-factor", "--runs", str(tmp_path / "short_runs"), "--env-id", "Hopper-v4")
+    assert unequal.returncode == 2 and "fewer than 2 finished runs: 0.20 (1 runs)" in unequal.stderr
+    assert run_report("pick-factor", "--runs", str(root), "--env-id", "Hopper-v4").stdout == "0.80\n"
     # tuning seeds carry no test; their README block: the factor table
     tuning, parts = report.write_report(runs, str(tmp_path / "t"), primary="none")
     assert [title for title, _, shown in parts if shown] == ["", table[3:]]
