@@ -868,6 +868,14 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     unequal = run_report("pick-factor", "--runs", str(tmp_path / "short_runs"), "--env-id", "Hopper-v4")
     assert unequal.returncode == 2 and "fewer than 2 finished runs: 0.20 (1 runs)" in unequal.stderr
     assert run_report("pick-factor", "--runs", str(root), "--env-id", "Hopper-v4").stdout == "0.80\n"
+    two_presets = tmp_path / "two_presets"  # another preset's factor runs stay out of the pick
+    shutil.copytree(root, two_presets)
+    for seed, best in ((101, 200.0), (102, 300.0)):
+        write_fake_run(two_presets, "Hopper-v4", "ppo", seed, best, [best], [best], preset="greedy",
+                       ms_threshold=None, ms_active_from_step=None)
+        write_fake_run(two_presets, "Hopper-v4", "ppo_ms_f0.30", seed, 0.0, [99.0] * 3, [99.0],
+                       preset="greedy", ms_threshold=eq_5_1(best, 0.3))
+    assert run_report("pick-factor", "--runs", str(two_presets), "--env-id", "Hopper-v4").stdout == "0.80\n"
     # tuning seeds carry no test; their README block: the factor table
     tuning, parts = report.write_report(runs, str(tmp_path / "t"), primary="none")
     assert [title for title, _, shown in parts if shown] == ["", table[3:]]
