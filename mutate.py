@@ -170,7 +170,7 @@ MUTANTS = {"ppo_ms.py": [
      "runs = [r for (e, _, p), g in groups.items() if (e, p) == (env, preset) for r in g]",
      "runs = [r for (e, _, p), g in groups.items() if e == env for r in g]"),
     ("pick-factor without --expect-seeds accepts a factor short of the fullest",
-     "need = a.expect_seeds or max([len(rs) for rs in by_factor.values()] + [1])",
+     "need = a.expect_seeds or max((len(rs) for rs in by_factor.values()), default=1)",
      "need = a.expect_seeds or 1"),
     ("the early-stopped test is not a primary test",
      'PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")',

@@ -1210,7 +1210,7 @@ def pick_command(runs, a):
     groups = groups_of(runs)
     by_factor = factor_runs(groups, a.env_id, a.preset)
     expected = [round(float(f), 2) for f in (a.expect_factors or "").replace(",", " ").split()]
-    need = a.expect_seeds or max([len(rs) for rs in by_factor.values()] + [1])  # else: the fullest factor's
+    need = a.expect_seeds or max((len(rs) for rs in by_factor.values()), default=1)  # or the fullest factor's
     short = [f"{f:.2f} ({len(by_factor.get(f, []))} runs)" for f in sorted(set(expected) | set(by_factor))
              if len(by_factor.get(f, [])) < need]
     if short:
