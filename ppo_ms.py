@@ -1,15 +1,14 @@
 """PPO with Model-Support (PPO_MS), in one file.
 
-Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support".
-CleanRL's continuous-action PPO plus Model-Support (MS), a copy of the actor trained by MSE on the
-state-action pairs of high-return episodes (Eq. 4.1), which draws a share 1 - p of the actions (Eq.
-4.2); the clipped objective takes the ratio against that mixture (Eq. 4.3-4.4). Both sample with one
-fixed, decaying std (Table 1). The trained agent is tested on noisy states (Sec. 7). Comments cite
-the README's "Implementation details" as "detail N".
+Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support". CleanRL's
+continuous PPO plus Model-Support (MS), a copy of the actor trained by MSE on the state-action pairs of
+high-return episodes (Eq. 4.1), which draws a share 1 - p of the actions (Eq. 4.2); the clipped objective
+takes the ratio against that mixture (Eq. 4.3-4.4). Both sample with one fixed, decaying std (Table 1). The
+agent is tested on noisy states (Sec. 7). Comments cite the README's "Implementation details" as "detail N".
 
     python ppo_ms.py --env-id Ant-v4 --ms-threshold-factor 0.8    # PPO_MS
     python ppo_ms.py --env-id Ant-v4 --no-ms                      # plain PPO, same seed
-    python ppo_ms.py --eval-only --checkpoint runs/<run>/agent.pt --eval-episodes 500
+    python ppo_ms.py --eval-only --checkpoint runs/<run> --eval-episodes 500   # noisy test of its agent.pt
 """
 import csv
 import hashlib
@@ -17,10 +16,12 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -33,9 +34,9 @@ import torch.nn as nn
 import tyro
 
 # Eq. 5.1's PPO_BestReturn per paper env without --ms-threshold, --ppo-best-return or dynamic mode: the
-# median of 10 --no-ms runs' best episodes at 1M steps (README, "The threshold table").
-REFERENCE_BEST_RETURNS = {"Ant-v4": 1048.0, "BipedalWalker-v3": 291.9, "HalfCheetah-v4": 4124.7,
-                          "Hopper-v4": 3258.1}
+# median of 5 --no-ms runs' best episodes at the paper's 5M steps (README, "The threshold table").
+REFERENCE_BEST_RETURNS = {"Ant-v4": 5398.5, "BipedalWalker-v3": 312.0, "HalfCheetah-v4": 9709.3,
+                          "Hopper-v4": 3960.5}
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}
 MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)
@@ -50,7 +51,7 @@ class Args:
     run_name: Optional[str] = None  # run folder name (default {env_id}__{exp_name}__{seed}__{unix time})
     progress: bool = True  # show a progress bar
     env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: the saved one)
-    total_timesteps: int = 1_000_000  # total env steps of training (the paper uses 5M)
+    total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (in whole rollouts)
     learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
     num_envs: int = 1  # parallel envs
     num_steps: int = 2048  # steps per env per rollout
@@ -77,23 +78,22 @@ class Args:
     ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
     ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
     ms_threshold: Optional[float] = None  # absolute threshold_MS (wins over everything else)
-    ppo_best_return: Optional[float] = None  # PPO's best return for Eq. 5.1 (default: the built-in table)
+    ppo_best_return: Optional[str] = None  # Eq. 5.1's PPO best: number or PPO run folder (default: table)
     ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far
     ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
     behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawer's
     penalty_coef: float = 0.0  # weight of the penalty of Eq. 4.5 in the loss (0: logged only)
     eval_episodes: int = 10  # noisy-test episodes after training (the paper uses 500; 0: no test)
-    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7 noise; mixed: add or mul per step
+    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7; none: the clean test, eval_clean.*
     eval_seed: int = 12345  # seed of the test's envs and noise
     eval_only: bool = False  # only test the agent of --checkpoint
-    checkpoint: Optional[str] = None  # agent.pt to test with --eval-only
+    checkpoint: Optional[str] = None  # agent.pt (or its run folder) to test with --eval-only
     save_best: bool = False  # also keep agent_best.pt, the agent at its best average training return
     capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
     video_episodes: int = 3  # how many of the test's episodes --capture-video records
 
 class UsageError(Exception):
     """Bad input: main() prints `error: <message>` and exits with code 2."""
-
 
 # ----------------------------------------------------------------------------- the maths
 def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
@@ -168,22 +168,18 @@ def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
     m2 = var * count + batch_var * batch_count + delta**2 * count * batch_count / total
     return mean + delta * batch_count / total, m2 / total, total
 
-
-# ----------------------------------------------------------------------------- networks
+# ----------------------------------------------------------------------------- networks and Dataset_MS
 class ObsNormalizer(nn.Module):
     """Running mean/var of raw observations, inside the model and shared by all nets (detail 3)."""
-
     def __init__(self, obs_dim, enabled=True):
         super().__init__()
         self.enabled = enabled
         self.register_buffer("mean", torch.zeros(obs_dim))
         self.register_buffer("var", torch.ones(obs_dim))
         self.register_buffer("count", torch.tensor(1e-4))
-
     def update(self, raw_obs):
         moments = raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs)
         self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *moments)
-
     def forward(self, raw_obs):
         if not self.enabled:
             return raw_obs
@@ -201,17 +197,14 @@ def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
 
 class Agent(nn.Module):
     """Sec. 4's actor-critic, its normaliser, and the env's action bounds (None: they are [-1, 1])."""
-
     def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None):
         super().__init__()
         self.obs_dim, self.act_dim, self.low, self.high = obs_dim, act_dim, low, high
         self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
         self.critic = make_mlp(obs_dim, 1, 1.0, tanh_out=False)
         self.actor_mean = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True)
-
     def mean_action(self, raw_obs):
         return self.actor_mean(self.obs_norm(raw_obs))
-
     @torch.no_grad()
     def act(self, raw_obs):
         """The env's action for raw observations: the mean action, clipped, rescaled (Sec. 7's tester)."""
@@ -232,27 +225,20 @@ def numpy_policy(actor, obs_norm):
             x = np.tanh(x @ w + b)
         return x
     return mean_action
-
-
-# ----------------------------------------------------------------------------- Dataset_MS
 class MSDataset:
     """Dataset_MS (Alg. 1): (raw state, action) pairs of whole episodes whose return reached the
     threshold, FIFO, at most `max_pairs`; and each env's episode in progress (detail 5)."""
-
     def __init__(self, max_pairs, num_envs):
         self.max_pairs, self.num_pairs = max_pairs, 0
         self.episodes = deque()  # (return, states, actions), oldest first
         self.current = [([], []) for _ in range(num_envs)]
-
     def __len__(self):
         return self.num_pairs
-
     def record(self, states, actions):
         """One step of every env: the states acted on and the actions taken (not modified later)."""
         for (ep_states, ep_actions), state, action in zip(self.current, states, actions):
             ep_states.append(state)
             ep_actions.append(action)
-
     def end_episode(self, env_index, episode_return, threshold):
         """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
         states, actions = self.current[env_index]
@@ -263,39 +249,33 @@ class MSDataset:
         self.num_pairs += len(states)
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
-
     def drop_below(self, threshold):
         self.episodes = deque(e for e in self.episodes if e[0] >= threshold)
         self.num_pairs = sum(len(e[1]) for e in self.episodes)
-
     def tensors(self):
         """(states, actions) of every stored pair."""
         return tuple(torch.from_numpy(np.concatenate([e[k] for e in self.episodes])) for k in (1, 2))
 
-
-# ----------------------------------------------------------------------------- envs
+# ----------------------------------------------------------------------------- envs, checks and files
 def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
     return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
 
 def step_envs(envs, env_actions):
     """Step every env; an ended episode resets in the same step, its last obs in `final_obs` {env: obs}."""
-    obs, rewards, terminations, truncations, final_obs = [], [], [], [], {}
+    steps, final_obs = [], {}
     for i, (env, action) in enumerate(zip(envs, env_actions)):
         o, r, term, trunc, _ = env.step(action)
         if term or trunc:
             final_obs[i], o = o, env.reset()[0]
-        for column, value in zip((obs, rewards, terminations, truncations), (o, r, term, trunc)):
-            column.append(value)
-    return np.stack(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
+        steps.append((o, r, term, trunc))
+    return (*map(np.array, zip(*steps)), final_obs)  # obs, rewards, terminations, truncations
 
 class RewardScaler:
     """CleanRL's reward scaling: by the running std of the discounted return, clipped (detail 10)."""
-
     def __init__(self, num_envs, gamma):
         self.gamma, self.ret = gamma, np.zeros(num_envs)
         self.mean, self.var, self.count = 0.0, 1.0, 1e-4
-
     def __call__(self, rewards, dones):
         ret, n = self.ret * self.gamma + rewards, len(rewards)
         ret_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
@@ -308,9 +288,6 @@ class RewardScaler:
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
     return policy_action if low is None else low + (policy_action + 1.0) * 0.5 * (high - low)
-
-
-# ----------------------------------------------------------------------------- checks and files
 def std_params(args):
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
     return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
@@ -321,15 +298,15 @@ def spaces_of(env_id):
         env = gym.make(env_id)
     except Exception as e:  # gymnasium raises several types for ids and missing extras
         raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4")
+    warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)  # gymnasium's v4 warning: once
     act, obs = env.action_space, env.observation_space
     env.close()
     if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
         raise UsageError(f"{env_id} has action space {act} and observation space {obs}; "
                          "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)")
     low, high = act.low.astype(np.float64), act.high.astype(np.float64)
-    if np.all(low == -1.0) and np.all(high == 1.0):
-        return obs.shape[0], act.shape[0], None, None  # the policy's own range: no rescaling
-    return obs.shape[0], act.shape[0], low, high
+    own_range = np.all(low == -1.0) and np.all(high == 1.0)  # the policy's [-1, 1]: no rescaling
+    return obs.shape[0], act.shape[0], *((None, None) if own_range else (low, high))
 
 # Every float flag must be finite; these flags must also lie in their interval
 POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size",
@@ -339,16 +316,15 @@ INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_th
              **dict.fromkeys(POSITIVE, "(0, inf)")}
 
 def check_args(args):
-    flag = lambda name: "--" + name.replace("_", "-")
     for f in fields(args):
-        value, interval = getattr(args, f.name), INTERVALS.get(f.name)
+        value, interval, flag = getattr(args, f.name), INTERVALS.get(f.name), "--" + f.name.replace("_", "-")
         if isinstance(value, float) and not math.isfinite(value):
-            raise UsageError(f"{flag(f.name)} must be a finite number, got {value}")
+            raise UsageError(f"{flag} must be a finite number, got {value}")
         if interval and value is not None:
             low, high = (float(x) for x in interval[1:-1].split(","))
             if not ((low <= value if interval[0] == "[" else low < value) and
                     (value <= high if interval[-1] == "]" else value < high)):
-                raise UsageError(f"{flag(f.name)} must lie in {interval}, got {value}")
+                raise UsageError(f"{flag} must lie in {interval}, got {value}")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
     if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
         raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
@@ -356,27 +332,41 @@ def check_args(args):
         raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide num_envs * num_steps")
     if args.eval_only and not (args.checkpoint and args.eval_episodes):
         raise UsageError("--eval-only needs --checkpoint PATH/agent.pt and a positive --eval-episodes")
+    if args.checkpoint and not args.eval_only:
+        raise UsageError("--checkpoint is read only with --eval-only (training always starts from scratch)")
     if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
 
 def fixed_threshold(args):
-    """Sec. 5.1: threshold_MS for the fixed mode, first match wins; None in dynamic mode."""
-    if args.ms_threshold is not None or args.ms_threshold_mode == "dynamic":
-        return args.ms_threshold
-    best = REFERENCE_BEST_RETURNS.get(args.env_id) if args.ppo_best_return is None else args.ppo_best_return
-    if best is None:
-        raise UsageError(f"no PPO best return is known for {args.env_id}: add --ppo-best-return R, "
-                         "--ms-threshold T, --ms-threshold-mode dynamic, or --no-ms")
-    return threshold_ms(best, args.ms_threshold_factor)
+    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode. --ppo-best-return
+    is a number or a PPO run's folder or summary.json (its best_return)."""
+    factor, given = args.ms_threshold_factor, args.ppo_best_return
+    if args.ms_threshold is not None:
+        return args.ms_threshold, f"{args.ms_threshold:g} (--ms-threshold)"
+    if args.ms_threshold_mode == "dynamic":
+        return None, f"dynamic, Eq. 5.1 with factor {factor:g} on this run's best episode so far"
+    best, source = REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
+    path = os.path.join(given, "summary.json") if given and os.path.isdir(given) else given
+    try:
+        if given is not None and os.path.exists(path):
+            best, source = float(json.loads(Path(path).read_text())["best_return"]), path
+        elif given is not None:
+            best, source = float(given), "--ppo-best-return"
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
+                         f"with a best_return ({type(e).__name__})")
+    if not math.isfinite(best):
+        raise UsageError(f"no finite PPO best return for {args.env_id} from {source}: add --ppo-best-return "
+                         "R or a PPO run's folder, --ms-threshold T, --ms-threshold-mode dynamic or --no-ms")
+    threshold = threshold_ms(best, factor)
+    return threshold, f"{threshold:.1f}, Eq. 5.1 with factor {factor:g} on PPO's best {best:g} ({source})"
 
 def code_version():
     """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
     git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
-    try:
-        commit = subprocess.run(git, capture_output=True, text=True).stdout.strip() or None
-    except OSError:  # no git on this machine
-        commit = None
-    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
+    git = shutil.which("git") and subprocess.run(git, capture_output=True, text=True)  # None without git
+    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(),
+            "git_commit": git and git.stdout.strip() or None}
 
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
@@ -389,7 +379,8 @@ def save_json(obj, path):
 def save_agent(path, agent, ms, args):
     bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}
     ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": agent.obs_dim,
-            "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {})}
+            "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {}),
+            **code_version()}
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
 
 def load_agent(path):
@@ -399,10 +390,9 @@ def load_agent(path):
         bounds = [None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high")]
         agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)
         agent.load_state_dict(ckpt["agent"])
-    except Exception as e:
-        raise UsageError(f"cannot load checkpoint {path!r} ({type(e).__name__}: {e}); pass an agent.pt")
+    except Exception as e:  # torch's own message runs to hundreds of characters: its type says enough
+        raise UsageError(f"cannot load {path!r}: not an agent.pt of ppo_ms.py ({type(e).__name__})")
     return agent.eval(), ckpt
-
 
 # ----------------------------------------------------------------------------- noisy testing (Sec. 7)
 def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episodes=0):
@@ -413,17 +403,14 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
     env = gym.make(env_id, **({"render_mode": "rgb_array", **camera} if video_dir else {}))
     returns, lengths = [], []
     for k in range(episodes):
-        obs, frames, done = env.reset(seed=seed + k)[0], [], False
-        returns.append(0.0)
-        lengths.append(0)
+        (obs, _), frames, done = env.reset(seed=seed + k), [], False
+        returns, lengths = returns + [0.0], lengths + [0]
         while not done:
             if video_dir and k < video_episodes:  # the frame of the state acted on
                 frames.append(env.render())
             action = agent.act(perturb_state(obs[None], rng, noise))[0]
-            obs, reward, terminated, truncated, _ = env.step(action)
-            returns[-1] += float(reward)
-            lengths[-1] += 1
-            done = terminated or truncated
+            obs, reward, term, trunc, _ = env.step(action)
+            returns[-1], lengths[-1], done = returns[-1] + float(reward), lengths[-1] + 1, term or trunc
         if frames:  # named by the episode's row in eval.csv
             import imageio.v2 as imageio
             os.makedirs(video_dir, exist_ok=True)
@@ -433,8 +420,9 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
     env.close()
     return returns, lengths
 
-def run_evaluation(agent, args, env_id, run_dir):
-    """Table 3: the noisy test's statistics into eval.json, every episode into eval.csv."""
+def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
+    """Table 3: the test's statistics into eval.json, every episode into eval.csv (eval_clean.* without
+    noise); `trained_by`, the sha256 of the ppo_ms.py that trained the agent, beside this one's."""
     start, video_dir = time.time(), os.path.join(run_dir, "videos") if args.capture_video else None
     try:
         returns, lengths = evaluate(agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed,
@@ -448,31 +436,35 @@ def run_evaluation(agent, args, env_id, run_dir):
     r = np.array(returns)
     stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise, "mean": r.mean(), "std": r.std(),
              "median": np.median(r), "max": r.max(), "min": r.min(), "eval_seed": args.eval_seed,
-             "wall_s": round(time.time() - start, 2), **code_version()}
-    with open(os.path.join(run_dir, "eval.csv"), "w", newline="") as f:
+             "wall_s": round(time.time() - start, 2), **code_version(), "trained_code_sha256": trained_by}
+    name = os.path.join(run_dir, "eval_clean" if args.eval_noise == "none" else "eval")
+    with open(name + ".csv", "w", newline="") as f:
         rows = zip(range(len(r)), map(repr, returns), lengths)
         csv.writer(f).writerows([("episode", "return", "length"), *rows])
-    save_json(stats, os.path.join(run_dir, "eval.json"))
-    print(f"noisy test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {stats['wall_s']} s\n"
+    save_json(stats, name + ".json")
+    print(f"{'clean' if args.eval_noise == 'none' else 'noisy'} test of {env_id}: {len(r)} episodes, noise "
+          f"{args.eval_noise}, {stats['wall_s']} s, {name}.json\n"
           + "\n".join(f"  {key:<7}{stats[key]:>12.2f}" for key in ("mean", "std", "median", "max", "min")))
     return stats
 
 def evaluate_checkpoint(args):
-    """--eval-only: test a saved agent, on its own env unless --env-id is given."""
-    if not os.path.isfile(args.checkpoint):
-        raise UsageError(f"checkpoint {args.checkpoint!r} does not exist")
-    agent, ckpt = load_agent(args.checkpoint)
+    """--eval-only: test a saved agent (a run folder: its agent.pt), on its env unless --env-id is given."""
+    path = os.path.join(args.checkpoint, "agent.pt") if os.path.isdir(args.checkpoint) else args.checkpoint
+    if not os.path.isfile(path):
+        raise UsageError(f"checkpoint {path!r} does not exist")
+    agent, ckpt = load_agent(path)
     env_id = args.env_id or ckpt["args"]["env_id"]
     obs_dim, act_dim, agent.low, agent.high = spaces_of(env_id)
     if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
         raise UsageError(f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
                          f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on")
-    beside_checkpoint = os.path.dirname(args.checkpoint)
+    beside_checkpoint, summary = os.path.dirname(path), Path(os.path.dirname(path), "summary.json")
+    trained_by = ckpt.get("code_sha256") or (json.loads(summary.read_text()).get("code_sha256")
+                                             if summary.is_file() else None)  # older agents: summary.json
     run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else beside_checkpoint
     os.makedirs(run_dir or ".", exist_ok=True)
     torch.set_num_threads(args.torch_threads)
-    return run_evaluation(agent, args, env_id, run_dir or ".")
-
+    return run_evaluation(agent, args, env_id, run_dir or ".", trained_by)
 
 # ----------------------------------------------------------------------------- training: Alg. 1's two phases
 @dataclass
@@ -640,7 +632,8 @@ TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learn
 
 def open_run(args):
     """The run folder, its TensorBoard writer and its progress.csv."""
-    run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    env_name = "".join(c if c.isalnum() or c in "._-" else "_" for c in args.env_id)  # module:Env-v0 ids
+    run_name = args.run_name or f"{env_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
     try:
         os.makedirs(run_dir, exist_ok=True)
@@ -666,8 +659,9 @@ def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
     batch_size = args.num_steps * args.num_envs
     num_iterations = args.total_timesteps // batch_size
-    threshold = fixed_threshold(args) if args.ms else None
+    threshold, threshold_source = fixed_threshold(args) if args.ms else (None, "none, MS is off (--no-ms)")
     run_name, run_dir, writer, progress_file, progress_csv = open_run(args)
+    print(describe_start(args, num_iterations, batch_size, threshold_source))
     # Seeding: the agent draws from the global generators, everything MS adds from ms_rng (detail 6)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -685,6 +679,7 @@ def train(args):
     ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
+    std = std_schedule(0, *std_params(args))
     ms_trained, ms_active_from, best_avg_return, interrupted = False, None, -math.inf, False
     table4 = np.zeros(4)  # after activation: MS-drawn actions, actions, clipped samples, MS's clipped ones
     seconds, start_time = {"rollout": 0.0, "update": 0.0}, time.time()
@@ -695,8 +690,7 @@ def train(args):
         for iteration in range(1, num_iterations + 1):
             tick = time.time()
             lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
+            optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
             # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
             std = std_schedule(run.global_step, *std_params(args))
             # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
@@ -728,8 +722,8 @@ def train(args):
                 best_avg_return = avg_return
                 save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args)
             bar.update(batch_size)
-            ms_state = "on" if ms_active else "off" if ms else "none"
-            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state}")
+            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS "
+                                + ("on" if ms_active else "off" if ms else "none"))
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here, and still write the agent and the summary
         interrupted = True
     finally:  # whatever ends the loop, SIGTERM gets its old handler back
@@ -737,8 +731,7 @@ def train(args):
     bar.close()
     for env in envs:
         env.close()
-    copied = ["env_id", "exp_name", "seed", "total_timesteps", "std_preset", "ms_p", "behavior_logprob",
-              "ms_threshold_mode"]
+    copied = "env_id exp_name seed total_timesteps std_preset ms_p behavior_logprob ms_threshold_mode".split()
     summary = {**{k: getattr(args, k) for k in copied}, "ms_enabled": args.ms, "run_name": run_name,
                "global_step": run.global_step, "ms_active_from_step": ms_active_from,
                "ms_threshold": None if run.threshold is None else float(run.threshold),
@@ -753,13 +746,36 @@ def train(args):
     save_json(summary, os.path.join(run_dir, "summary.json"))
     writer.close()
     progress_file.close()
-    print(f"{run_name}: {run.global_step} steps, final avg return {summary['final_avg_return']}, "
-          f"best {summary['best_return']}, {summary['sps']} SPS, MS active from {ms_active_from}")
     if interrupted:
         print(f"interrupted: saved agent.pt and summary.json in {run_dir}", file=sys.stderr)
     elif args.eval_episodes:
-        summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir)
+        summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir, summary["code_sha256"])
+    print(describe_end(summary, run_dir, std, args))
     return summary
+
+def describe_start(args, num_iterations, batch_size, source):
+    """The console's first lines: the budget as Alg. 1 spends it, the std schedule, threshold_MS's source."""
+    (init, rate, freq, floor), steps = std_params(args), num_iterations * batch_size
+    dropped = f" ({args.total_timesteps - steps:,} dropped: whole rollouts)" * (steps < args.total_timesteps)
+    return (f"{args.env_id}, {'PPO_MS' if args.ms else 'PPO'}, seed {args.seed}: {num_iterations} iterations "
+            f"x {batch_size} steps = {steps:,} env steps{dropped}\nstd (Table 1, {args.std_preset}): "
+            f"{init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\nMS threshold: {source}")
+
+def describe_end(s, run_dir, std, args):
+    """The console's last lines: where the files are, the two scores and what each measures, what MS did."""
+    f1 = lambda x: "none" if x is None else f"{x:.1f}"
+    best, threshold, test = s["best_return"], s["ms_threshold"], s.get("eval") or {}
+    below = best is None or threshold is None or best < threshold  # else reached in the last iteration
+    ms = ("off (--no-ms, plain PPO)" if not args.ms else
+          f"never active: best episode {f1(best)} {'<' if below else '>='} threshold {f1(threshold)}"
+          if s["ms_active_from_step"] is None else f"active from step {s['ms_active_from_step']:,} of "
+          f"{s['global_step']:,}, drew {s['ms_sample_fraction']:.1%} of the actions since")
+    share = f"; once MS is active, {1 - args.ms_p:.0%} of the actions from MS" if args.ms else ""
+    return (f"run folder: {run_dir}{' (interrupted)' if s['interrupted'] else ''}\ntraining return, the "
+            f"behaviour policy (sampled with std {std:g}{share}):\n  last 10 episodes "
+            f"{f1(s['final_avg_return'])}, best episode {f1(best)} (of {s['episodes']})\nMS: {ms}\n"
+            + (f"{'clean' if test['noise'] == 'none' else 'noisy'} test, the agent alone (mean action): mean "
+               f"{test['mean']:.1f} of {test['episodes']} episodes ({test['noise']})" if test else "no test"))
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv, description=__doc__)
@@ -779,7 +795,6 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         sys.exit(130)
-
 
 if __name__ == "__main__":
     main()

@@ -6,6 +6,7 @@
     python report.py pick-factor --runs results/runs_factor/tuning --env-id Hopper-v4 [--expect-seeds 3]
     python report.py reference-returns --runs results/runs    # ppo_ms.py's REFERENCE_BEST_RETURNS
     python report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
+    python report.py act-check --runs results/runs_5m    # act_check.json beside each agent.pt without one
 
 One run (one seed, one agent) is the unit and gives one number per score: its final average training return,
 the area under its learning curve and its noisy-test mean. Groups of 5 or more seeds get an IQM with a
@@ -17,6 +18,7 @@ import argparse
 import contextlib
 import csv
 import functools
+import glob
 import json
 import os
 import subprocess
@@ -1273,6 +1275,41 @@ def reference_command(argv):
     return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
 
 
+def act_check(agent, env_id, seed=12345):
+    """An agent's act_check: 16 states of its own un-noised episode from reset(seed) (every 8th of its first
+    128 steps) and act() on them, so that a copy of the agent can be checked on any machine."""
+    import gymnasium as gym
+    env, states = gym.make(env_id), []
+    obs = env.reset(seed=seed)[0]
+    for _ in range(128):
+        states.append(obs)
+        obs, _, terminated, truncated, _ = env.step(agent.act(obs))
+        obs = env.reset()[0] if terminated or truncated else obs
+    states = np.array(states[::8], np.float32)
+    return {"states": states.tolist(), "actions": agent.act(states).astype(float).tolist(),
+            "how": f"report.py act-check: every 8th state of the agent's un-noised episode from reset(seed={seed}), "
+                   "first 128 steps; actions: agent.act(states)"}
+
+
+def act_check_command(argv):
+    """act-check: act_check.json beside each agent.pt of --runs that has none (see act_check)."""
+    parser = argparse.ArgumentParser(prog="report.py act-check")
+    parser.add_argument("--runs", required=True)
+    parser.add_argument("--seed", type=int, default=12345)
+    a = parser.parse_args(argv[1:])
+    import ppo_ms
+    paths = sorted(glob.glob(os.path.join(a.runs, "*", "agent.pt")))
+    if not paths:
+        raise ReportError(f"no agent.pt in {a.runs}/*/")
+    for path in paths:
+        out = os.path.join(os.path.dirname(path), "act_check.json")
+        if not os.path.exists(out):
+            agent, ckpt = ppo_ms.load_agent(path)
+            with open(out, "w") as f:
+                json.dump({**act_check(agent, ckpt["args"]["env_id"], a.seed), **ppo_ms.code_version()}, f)
+            print(out)
+
+
 def filmstrip_command(argv):
     """A PNG of a few frames of an mp4 (--capture-video's), evenly spaced from first to last, side by side."""
     parser = argparse.ArgumentParser(prog="report.py filmstrip")
@@ -1356,6 +1393,8 @@ def main(argv=None):
             print(reference_command(argv))
         elif argv and argv[0] == "filmstrip":
             filmstrip_command(argv)
+        elif argv and argv[0] == "act-check":
+            act_check_command(argv)
         else:
             report_command(argv)
     except ReportError as e:

@@ -169,16 +169,29 @@ def test_threshold_rule(best, f1, f2):
     assert threshold_ms(best, lo) <= threshold_ms(best, hi)
 
 
-def test_threshold_sources_and_missing_table_entry():
+def test_threshold_sources_and_missing_table_entry(tmp_path):
     a = Args(env_id="Pendulum-v1")
     with pytest.raises(ppo_ms.UsageError, match="--ppo-best-return"):
         ppo_ms.fixed_threshold(a)
-    pendulum = Args(env_id="Pendulum-v1", ppo_best_return=-200.0, ms_threshold_factor=0.5)
-    assert ppo_ms.fixed_threshold(pendulum) == -300.0
-    assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold=7.0, ppo_best_return=1.0)) == 7.0
-    assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold_mode="dynamic")) is None
+    pendulum = Args(env_id="Pendulum-v1", ppo_best_return="-200", ms_threshold_factor=0.5)
+    assert ppo_ms.fixed_threshold(pendulum) == (-300.0, "-300.0, Eq. 5.1 with factor 0.5 on PPO's best -200 "
+                                                "(--ppo-best-return)")
+    assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold=7.0, ppo_best_return="1"))[0] == 7.0
+    assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold_mode="dynamic"))[0] is None
     for env_id, best in ppo_ms.REFERENCE_BEST_RETURNS.items():
-        assert ppo_ms.fixed_threshold(Args(env_id=env_id, ms_threshold_factor=0.5)) == threshold_ms(best, 0.5)
+        threshold, source = ppo_ms.fixed_threshold(Args(env_id=env_id, ms_threshold_factor=0.5))
+        assert threshold == threshold_ms(best, 0.5) and source.endswith("(the built-in table)")
+    # the paper's rule in one step: a PPO run's folder or its summary.json gives its best_return
+    (tmp_path / "ppo_run").mkdir()
+    (tmp_path / "ppo_run" / "summary.json").write_text(json.dumps({"best_return": 250.0}))
+    for given in (tmp_path / "ppo_run", tmp_path / "ppo_run" / "summary.json"):
+        threshold, source = ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=str(given)))
+        assert threshold == 200.0 and str(tmp_path / "ppo_run" / "summary.json") in source
+    (tmp_path / "no_best").mkdir()
+    (tmp_path / "no_best" / "summary.json").write_text(json.dumps({"best_return": None}))
+    for given in (tmp_path / "no_best", tmp_path / "nothing_here", "inf"):
+        with pytest.raises(ppo_ms.UsageError, match="--ppo-best-return"):
+            ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=str(given)))
 
 
 # ----------------------------------------------------------------------------- 6. Dataset_MS
@@ -321,7 +334,7 @@ def test_same_seed_same_run(tmp_path):
 # ----------------------------------------------------------------------------- 10. end to end
 @pytest.mark.parametrize("env_id", ["Hopper-v4", "BipedalWalker-v3"])
 def test_end_to_end_files(tmp_path, env_id):
-    r = run_cli("--env-id", env_id, "--total-timesteps", "1536", "--num-steps", "256",
+    r = run_cli("--env-id", env_id, "--total-timesteps", "1600", "--num-steps", "256",
                 "--num-minibatches", "4", "--update-epochs", "2", "--ms-threshold", "-1e9",
                 "--output-dir", str(tmp_path), "--run-name", "e2e",
                 "--eval-episodes", "2", "--no-progress")
@@ -341,6 +354,36 @@ def test_end_to_end_files(tmp_path, env_id):
     with open(os.path.join(HERE, "ppo_ms.py"), "rb") as f:  # every record names the code that made it
         sha256 = hashlib.sha256(f.read()).hexdigest()
     assert summary["code_sha256"] == sha256 == json.loads((run_dir / "eval.json").read_text())["code_sha256"]
+    # the console: the budget, the std schedule, the threshold's source first; what happened last
+    out, test = r.stdout.splitlines(), json.loads((run_dir / "eval.json").read_text())
+    assert out[:3] == [f"{env_id}, PPO_MS, seed 1: 6 iterations x 256 steps = 1,536 env steps (64 dropped: whole "
+                       "rollouts)", "std (Table 1, standard): 0.6, minus 0.05 every 250,000 steps, floor 0.1",
+                       "MS threshold: -1e+09 (--ms-threshold)"]
+    assert out[-5:] == [
+        f"run folder: {run_dir}",
+        "training return, the behaviour policy (sampled with std 0.6; once MS is active, 5% of the actions from MS):",
+        f"  last 10 episodes {summary['final_avg_return']:.1f}, best episode {summary['best_return']:.1f} (of "
+        f"{summary['episodes']})",
+        f"MS: active from step 256 of 1,536, drew {summary['ms_sample_fraction']:.1%} of the actions since",
+        f"noisy test, the agent alone (mean action): mean {test['mean']:.1f} of 2 episodes (mixed)"]
+    assert f"{run_dir / 'eval.json'}" in r.stdout
+    assert r.stderr.count("is out of date") == (env_id.endswith("-v4"))  # gymnasium's v4 warning: once
+
+
+def test_the_console_says_why_ms_never_activated_and_run_folders_suit_every_file_system(tmp_path, capsys):
+    """gymnasium's module:Env-v0 form makes a folder name without the colon; MS's threshold out of reach."""
+    args = tiny_args(tmp_path, env_id="gymnasium.envs.classic_control:Pendulum-v1", ppo_best_return="1e9",
+                     ms_threshold_factor=0.5, run_name=None)
+    summary = ppo_ms.train(args)
+    (run_dir,) = tmp_path.iterdir()
+    assert run_dir.name.startswith("gymnasium.envs.classic_control_Pendulum-v1__ppo_ms__1__")
+    out = capsys.readouterr().out.splitlines()
+    assert out[2] == "MS threshold: 500000000.0, Eq. 5.1 with factor 0.5 on PPO's best 1e+09 (--ppo-best-return)"
+    assert summary["ms_active_from_step"] is None and summary["best_return"] < 0
+    assert out[-3:] == [
+        f"  last 10 episodes {summary['final_avg_return']:.1f}, best episode {summary['best_return']:.1f} (of "
+        f"{summary['episodes']})",
+        f"MS: never active: best episode {summary['best_return']:.1f} < threshold 500000000.0", "no test"]
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -374,6 +417,8 @@ BAD_INPUT = [
     (["--no-ms", "--output-dir", "/proc/no/such/dir"], "--output-dir"),
     (["--eval-only"], "--checkpoint"),
     (["--eval-only", "--checkpoint", "/no/such/agent.pt"], "does not exist"),
+    (["--checkpoint", "runs/x/agent.pt"], "--eval-only"),
+    (["--env-id", "Pendulum-v1", "--ppo-best-return", "/no/such/run"], "--ppo-best-return"),
 ]
 
 
@@ -488,18 +533,30 @@ def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
     # beside the checkpoint when no run name is given
     ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
                  "--eval-noise", "none"])
-    assert json.loads((tmp_path / "run" / "eval.json").read_text())["noise"] == "none"
+    clean = json.loads((tmp_path / "run" / "eval_clean.json").read_text())  # the clean test has files of its own
+    assert clean["noise"] == "none" and not (tmp_path / "run" / "eval.json").exists()
+    assert (tmp_path / "run" / "eval_clean.csv").read_text().count("\n") == 3
+    # stamped with the evaluating code's version and the training code's (the same file here)
+    assert clean["code_sha256"] == clean["trained_code_sha256"] == load_ckpt(tmp_path / "run")["code_sha256"]
 
 
 def test_bad_checkpoints(tmp_path, capsys, checkpoint):
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"not a checkpoint")
-    for flags, words in ((["--checkpoint", str(bad)], "cannot load"),
+    (tmp_path / "empty_run").mkdir()
+    for flags, words in ((["--checkpoint", str(bad)], "not an agent.pt of ppo_ms.py"),
+                         (["--checkpoint", str(tmp_path / "empty_run")], "empty_run/agent.pt' does not exist"),
                          (["--checkpoint", str(checkpoint), "--env-id", "HalfCheetah-v4"], "sizes")):
         with pytest.raises(SystemExit) as exit_info:
             ppo_ms.main(["--eval-only", *flags])
         assert exit_info.value.code == 2
-        assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error:")
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert last.startswith("error:") and words in last and len(last) < 200, last
+
+
+def test_a_run_folder_as_checkpoint_means_its_agent_pt(capsys, checkpoint):
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint.parent), "--eval-episodes", "1"])
+    assert json.loads((checkpoint.parent / "eval.json").read_text())["episodes"] == 1
 
 
 def test_save_best_writes_at_each_new_maximum_of_the_10_episode_mean(tmp_path, monkeypatch):
@@ -1209,7 +1266,7 @@ def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch,
     out = capsys.readouterr().out
     video = tmp_path / "run" / "videos" / "episode-0.mp4"
     assert video.stat().st_size > 0 and not (tmp_path / "run" / "videos" / "episode-1.mp4").exists()
-    with open(tmp_path / "run" / "eval.csv") as f:
+    with open(tmp_path / "run" / "eval_clean.csv") as f:  # --eval-noise none: the clean test's files
         rows = list(csv.DictReader(f))
     assert imageio_ffmpeg.count_frames_and_secs(str(video))[0] == int(rows[0]["length"])  # a frame per step
     assert f"episode-0.mp4: return {float(rows[0]['return']):.2f}" in out
@@ -1273,21 +1330,89 @@ def test_actions_are_rescaled_to_the_env_bounds():
     np.testing.assert_allclose(agent.act(obs), 3.0 * mean, atol=1e-6)
 
 
+# act() against an act_check's recorded actions: a float32 forward pass whose kernels round differently on
+# another CPU (or under MKL_CBWR, another thread count, float64) moves an action by at most 1.3e-6 here (60
+# committed agents); two seeds' agents of one env differ by at least 0.48 on each other's states
+ACT_ATOL = 1e-4
+
+
+def act_gap(agent, check):
+    """The largest |act(state) - recorded action| over an act_check; inf if the agent cannot take the states."""
+    try:
+        actions = agent.act(np.asarray(check["states"], np.float32))
+    except RuntimeError:  # another env's agent: the sizes do not fit
+        return math.inf
+    return float(np.abs(actions - np.asarray(check["actions"])).max())
+
+
 def committed_agents():
-    """One committed agent of each env of the 5M study (its first run by name), with its record."""
-    first = {}
-    for path in sorted(glob.glob(os.path.join(HERE, "results", "runs_5m", "*", "agent.pt"))):
-        first.setdefault(os.path.basename(os.path.dirname(path)).split("__")[0], os.path.dirname(path))
-    return sorted(first.values())
+    """Every committed agent.pt (the 5M study's 60) with its act_check.json (report.py act-check)."""
+    return sorted(glob.glob(os.path.join(HERE, "results", "**", "agent.pt"), recursive=True))
 
 
-@pytest.mark.parametrize("record", committed_agents(), ids=os.path.basename)
-def test_a_committed_agent_reproduces_the_start_of_its_noisy_test(record):
-    with open(os.path.join(record, "eval.json")) as f:
-        recorded = json.load(f)
-    with open(os.path.join(record, "eval.csv")) as f:
-        recorded_returns = [float(row["return"]) for row in csv.DictReader(f)]
-    agent, ckpt = ppo_ms.load_agent(os.path.join(record, "agent.pt"))
-    assert ckpt["args"]["env_id"] == recorded["env_id"] and len(recorded_returns) == recorded["episodes"]
-    returns, _ = ppo_ms.evaluate(agent, recorded["env_id"], 2, recorded["noise"], recorded["eval_seed"])
-    assert returns == recorded_returns[:2]  # exactly: same agent, same seeds, same noise
+def act_check_of(path):
+    with open(os.path.join(os.path.dirname(path), "act_check.json")) as f:
+        return json.load(f)
+
+
+def test_every_committed_agent_acts_as_its_act_check_records():
+    """Portable: states and actions recorded on one machine, act() recomputed here within ACT_ATOL."""
+    paths = committed_agents()
+    assert len(paths) == 60
+    gaps = {os.path.basename(os.path.dirname(p)): act_gap(ppo_ms.load_agent(p)[0], act_check_of(p)) for p in paths}
+    assert max(gaps.values()) < ACT_ATOL, {name: gap for name, gap in gaps.items() if gap >= ACT_ATOL}
+
+
+def test_the_act_check_holds_under_another_kernel_mode():
+    """MKL's reproducibility mode changes how the matrix kernels round (the old exact test failed under it)."""
+    code = ("import glob, json, os, sys, numpy as np, ppo_ms\n"
+            "paths = sorted(glob.glob('results/**/agent.pt', recursive=True))\n"
+            "checks = [json.load(open(os.path.join(os.path.dirname(p), 'act_check.json'))) for p in paths]\n"
+            "print(max(float(np.abs(ppo_ms.load_agent(p)[0].act(np.asarray(c['states'], np.float32))"
+            " - np.asarray(c['actions'])).max()) for p, c in zip(paths, checks)))")
+    for mode in ("COMPATIBLE", "AVX2"):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE, timeout=120,
+                           env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"})
+        assert r.returncode == 0, r.stderr
+        assert float(r.stdout) < ACT_ATOL
+
+
+def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):
+    """Another seed's or env's agent, the normaliser not restored, MS's weights as the actor's, the action
+    bounds lost: each fails the check that the right file passes."""
+    runs = os.path.join(HERE, "results", "runs_5m")
+    right = os.path.join(runs, "Hopper-v4__ppo_ms__standard__s1", "agent.pt")
+    check = act_check_of(right)
+    assert act_gap(ppo_ms.load_agent(right)[0], check) < ACT_ATOL
+
+    def edited(edit, source=right):
+        ckpt = torch.load(source, weights_only=True)
+        edit(ckpt)
+        torch.save(ckpt, tmp_path / "wrong.pt")
+        return ppo_ms.load_agent(str(tmp_path / "wrong.pt"))[0]
+
+    def ms_as_actor(ckpt):
+        ckpt["agent"].update({f"actor_mean.{k}": v for k, v in ckpt["ms"].items()})
+
+    def normaliser_reset(ckpt):
+        ckpt["agent"].update({"obs_norm.mean": torch.zeros(11), "obs_norm.var": torch.ones(11)})
+    wrong = {"another seed": ppo_ms.load_agent(right.replace("s1", "s2"))[0],
+             "another env": ppo_ms.load_agent(right.replace("Hopper", "HalfCheetah"))[0],
+             "another method": ppo_ms.load_agent(right.replace("ppo_ms", "ppo"))[0],
+             "normaliser not restored": edited(normaliser_reset),
+             "normaliser off": edited(lambda ckpt: ckpt["args"].update(norm_obs=False)),
+             "MS's weights as the actor's": edited(ms_as_actor)}
+    for what, agent in wrong.items():
+        assert act_gap(agent, check) > 100 * ACT_ATOL, what
+    # the bounds: an agent of a [-3, 3] env whose mean action is 0.6, saved, with its act_check from report.py
+    agent = Agent(4, 1, True, np.array([-3.0]), np.array([3.0]))
+    with torch.no_grad():
+        agent.actor_mean[-2].weight.zero_()
+        agent.actor_mean[-2].bias.fill_(math.atanh(0.6))
+    ppo_ms.save_agent(str(tmp_path / "bounded.pt"), agent, None, Args(env_id="InvertedPendulum-v4"))
+    import report
+    bounded = report.act_check(ppo_ms.load_agent(str(tmp_path / "bounded.pt"))[0], "InvertedPendulum-v4")
+    assert np.shape(bounded["states"]) == (16, 4)
+    np.testing.assert_allclose(bounded["actions"], 1.8, rtol=1e-5)
+    lost = edited(lambda ckpt: ckpt.update(low=None, high=None), tmp_path / "bounded.pt")
+    assert act_gap(lost, bounded) > 100 * ACT_ATOL

@@ -559,13 +559,14 @@ def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
 
 
 def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_study():
-    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on results/runs: the verdict
-    study's PPO runs, 10 seeds of each paper env at 1M steps. Code and records cannot drift apart."""
+    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on results/runs_5m: the 5M study's
+    PPO runs, 5 seeds of each paper env at the paper's budget. Code and records cannot drift apart (the table
+    holds the records' medians rounded to 0.1, the same on every machine)."""
     import ppo_ms
-    table = report.reference_returns(report.load_runs(os.path.join(HERE, "results", "runs"))[0])
+    table = report.reference_returns(report.load_runs(os.path.join(HERE, "results", "runs_5m"))[0])
     assert {env: value for env, (value, _, _) in table.items()} == ppo_ms.REFERENCE_BEST_RETURNS
     assert [(sorted(seeds), budgets) for _, seeds, budgets in table.values()] == [
-        (list(range(1, 11)), ["1000000"])] * 4
+        (list(range(1, 6)), ["5000000"])] * 4
 
 
 # ----------------------------------------------------------------------------- report.py: the declared tests
