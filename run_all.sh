@@ -6,10 +6,10 @@
 #   DRY_RUN=1 ./run_all.sh        print one command per line, run nothing
 # The full 10-seed study:
 #   ENVS="Hopper-v4 HalfCheetah-v4 BipedalWalker-v3 Ant-v4" SEEDS=10 DYNAMIC_SEEDS=5 TOTAL_TIMESTEPS=1000000 \
-#     EVAL_EPISODES=100 JOBS=2 RECORDS=results/runs ./run_all.sh
+#     EVAL_EPISODES=100 JOBS=2 RESULTS=results/1m RECORDS=results/1m/runs ./run_all.sh
 # The paper's budget (5M steps, 500-episode test), with the trained agents kept:
 #   ENVS="Hopper-v4 Ant-v4 BipedalWalker-v3 HalfCheetah-v4" SEEDS=5 DYNAMIC_SEEDS=5 TOTAL_TIMESTEPS=5000000 \
-#     EVAL_EPISODES=500 JOBS=2 OUT=runs_5m RESULTS=results/5m RECORDS=results/runs_5m RECORD_AGENT=1 \
+#     EVAL_EPISODES=500 JOBS=2 OUT=runs_5m RESULTS=results/5m RECORDS=results/5m/runs RECORD_AGENT=1 \
 #     ./run_all.sh
 # A run that fails is named, with its log, at the end, and the script exits 1; a PPO_MS run whose PPO
 # threshold run did not finish does not start.
@@ -38,7 +38,7 @@ THRESHOLD_FROM=${THRESHOLD_FROM:-seed}  # PPO_MS threshold from: seed, its own s
 DYNAMIC_SEEDS=${DYNAMIC_SEEDS:-0}    # K: also PPO_MS with the dynamic threshold, seeds 1..K, on every env
 EVAL_EPISODES=${EVAL_EPISODES:-500}
 OUT=${OUT:-runs}
-RESULTS=${RESULTS:-results}
+RESULTS=${RESULTS:-${OUT}_report}  # tables and figures (a study page folder: RESULTS=results/<study>)
 RECORDS=${RECORDS:-}                 # a folder: each finished run's small records go to RECORDS/<run>/
 RECORD_AGENT=${RECORD_AGENT:-0}      # 1: the records also keep the trained agent, agent.pt (about 100 KB)
 EVAL_BEST=${EVAL_BEST:-0}            # 1: --save-best, and the noisy test of agent_best.pt too (eval_best.*)
@@ -83,12 +83,12 @@ job() {
   run+=" $EXTRA $*"
   if [ "$EVAL_BEST" = 1 ]; then run+=" --save-best"; fi
   if [ "$method" = ppo_ms_tuned ]; then  # the factor, picked on the tuning records
-    threshold="f=\$($PY report.py pick-factor --runs $TUNED_FROM --env-id $env --preset $preset"
+    threshold="f=\$($PY tools/report.py pick-factor --runs $TUNED_FROM --env-id $env --preset $preset"
     threshold+=" --expect-seeds $TUNED_SEEDS --expect-factors $(echo $TUNED_FACTORS | tr ' ' ,)"
     threshold+=" 2> $OUT/$name.log) && "
   fi
   if [ "$base" != - ]; then
-    threshold+="t=\$($PY report.py best-return --runs $OUT --env-id $env --preset $preset --exp-name $base"
+    threshold+="t=\$($PY tools/report.py best-return --runs $OUT --env-id $env --preset $preset --exp-name $base"
     if [ "$THRESHOLD_FROM" = seed ]; then threshold+=" --seed $seed"
     else threshold+=" --expect-seeds $SEEDS"; fi
     threshold+=" 2> $OUT/$name.log) && "
@@ -142,7 +142,7 @@ ms_phase() {
     job "$env" "$preset" "$seed" ppo_ms_dynamic - --ms-threshold-mode dynamic
   done; done; done
 }
-report=("$PY" report.py --runs "$OUT" --out "$RESULTS" --primary "$PRIMARY" --expect-seeds "$SEEDS")
+report=("$PY" tools/report.py --runs "$OUT" --out "$RESULTS" --primary "$PRIMARY" --expect-seeds "$SEEDS")
 if [ "$DYNAMIC_SEEDS" -gt 0 ]; then report+=(--expect-seeds "ppo_ms_dynamic=$DYNAMIC_SEEDS"); fi
 
 if [ "${DRY_RUN:-0}" = 1 ]; then

@@ -1294,15 +1294,16 @@ def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
     assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
 
 
-def test_readme_act_example_runs_as_written(checkpoint):
+def test_readme_act_example_runs_as_written(monkeypatch):
+    """As a new user runs it, from the top of a fresh clone: on a committed agent."""
     with open(os.path.join(HERE, "README.md")) as f:
         readme = f.read()
     code = readme.split("<!-- act example -->")[1].split("```python")[1].split("```")[0]
     assert "load_agent" in code and "agent.act(" in code
-    path = code.split('load_agent("')[1].split('"')[0]
+    monkeypatch.chdir(HERE)
     namespace = {}
-    exec(code.replace(path, str(checkpoint)), namespace)
-    assert namespace["steps"] > 0
+    exec(code, namespace)
+    assert namespace["steps"] > 100  # a trained Hopper: not a fall at the start
 
 
 def test_value_loss_is_half_the_clipped_mse():
@@ -1380,7 +1381,7 @@ def test_the_act_check_holds_under_another_kernel_mode():
 def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):
     """Another seed's or env's agent, the normaliser not restored, MS's weights as the actor's, the action
     bounds lost: each fails the check that the right file passes."""
-    runs = os.path.join(HERE, "results", "runs_5m")
+    runs = os.path.join(HERE, "results", "5m", "runs")
     right = os.path.join(runs, "Hopper-v4__ppo_ms__standard__s1", "agent.pt")
     check = act_check_of(right)
     assert act_gap(ppo_ms.load_agent(right)[0], check) < ACT_ATOL
@@ -1410,6 +1411,7 @@ def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):
         agent.actor_mean[-2].weight.zero_()
         agent.actor_mean[-2].bias.fill_(math.atanh(0.6))
     ppo_ms.save_agent(str(tmp_path / "bounded.pt"), agent, None, Args(env_id="InvertedPendulum-v4"))
+    sys.path.insert(0, os.path.join(HERE, "tools"))
     import report
     bounded = report.act_check(ppo_ms.load_agent(str(tmp_path / "bounded.pt"))[0], "InvertedPendulum-v4")
     assert np.shape(bounded["states"]) == (16, 4)

@@ -1,18 +1,18 @@
 """Tables and figures of the paper's study from run folders (run_all.sh writes them).
 
-    python report.py --runs runs --out results [--expect-seeds 10] [--readme README.md] [--no-figures]
-    python report.py best-return --runs runs --env-id Hopper-v4 [--preset standard --exp-name ppo --seed 1]
-    python report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
-    python report.py pick-factor --runs results/runs_factor/tuning --env-id Hopper-v4 [--expect-seeds 3]
-    python report.py reference-returns --runs results/runs    # ppo_ms.py's REFERENCE_BEST_RETURNS
-    python report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
-    python report.py act-check --runs results/runs_5m    # act_check.json beside each agent.pt without one
+    python tools/report.py --runs runs --out runs_report [--expect-seeds 10] [--readme PAGE.md] [--no-figures]
+    python tools/report.py best-return --runs runs --env-id Hopper-v4 [--preset standard --exp-name ppo --seed 1]
+    python tools/report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
+    python tools/report.py pick-factor --runs results/factor/runs/tuning --env-id Hopper-v4 [--expect-seeds 3]
+    python tools/report.py reference-returns --runs results/5m/runs    # ppo_ms.py's REFERENCE_BEST_RETURNS
+    python tools/report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
+    python tools/report.py act-check --runs results/5m/runs    # act_check.json beside each agent.pt lacking one
 
 One run (one seed, one agent) is the unit and gives one number per score: its final average training return,
 the area under its learning curve and its noisy-test mean. Groups of 5 or more seeds get an IQM with a
 stratified-bootstrap 95% CI, and probabilities of improvement get CIs (rliable, Agarwal et al. 2021); smaller
 groups get the mean and every seed's value, with no IQM and no CI. PPO_MS and PPO are compared as pairs by
-seed, with the tests the README declares ("The declared tests"); from Python, report(runs_dir, out_dir).
+seed, with the declared tests (declared_tests.py; results/README.md); from Python, report(runs_dir, out_dir).
 """
 import argparse
 import contextlib
@@ -26,21 +26,24 @@ import sys
 import textwrap
 import warnings
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: ppo_ms.py, results/
+sys.path.insert(0, ROOT)
+
 import numpy as np
+from declared_tests import (ALPHA, EXACT_MAX_PAIRS, OWN_FAMILY, PERMUTATIONS, PRIMARY, RANDOM_RETURN,  # noqa: F401
+                            TEST_RESAMPLES,
+                            TEST_SEED, TIE, adjusted, base_of, bootstrap_ci, compared, holm, label_permutation_p,
+                            normalised_groups, outcome, paired_differences, pooled_differences, pooled_test,
+                            primaries, scale, scipy_p, scored, sign_flip_p, unpaired_pooled_test, values_of,
+                            weighted_mean)
 
 MIN_SEEDS = 5  # fewer seeds: no IQM, no CI
 BOOTSTRAP_REPS, BOOTSTRAP_SEED = 2000, 0
-# Mean episode return of uniform random actions (env.action_space.sample()), 100 episodes, gymnasium 1.4:
-#   python report.py random-return --env-id ENV --episodes 100 --seed 0
-# Ant-v4's random episodes end early (139 steps on average) when the torso leaves the healthy height range.
-RANDOM_RETURN = {"Hopper-v4": 17.67, "HalfCheetah-v4": -282.49, "BipedalWalker-v3": -102.82, "Ant-v4": -46.95}
 SCORES = {"final_avg_return": "final average training return", "auc": "learning curve's AUC",
-          "test_mean": "noisy-test mean", "test_best_mean": "early-stopped agent's noisy-test mean"}
+          "test_mean": "noisy-test mean", "test_best_mean": "early-stopped agent's noisy-test mean",
+          "clean_mean": "clean-test mean"}
 SHORT = {"final_avg_return": "training return", "auc": "AUC", "test_mean": "noisy test",
-         "test_best_mean": "early-stopped test"}
-# The declared primary tests, Holm over those a study has (the early-stopped agents' test: the greedy
-# study's, from eval_best.json); the AUC's is secondary
-PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")
+         "test_best_mean": "early-stopped test", "clean_mean": "clean test"}
 # The paper's numbers, (PPO, PPO_MS): Table 2's final average training return, Table 3's noisy-test mean
 PAPER = {"final_avg_return": {"BipedalWalker-v3": (150.21, 190.15), "Ant-v4": (800.32, 1100.42),
                               "Hopper-v4": (1450.77, 2270.31), "HalfCheetah-v4": (1179.65, 1730.74)},
@@ -50,9 +53,6 @@ NAMES = {"ppo": "PPO", "ppo_ms": "PPO_MS", "ppo_ms_selected": "PPO_MS selected",
          "ppo_ms_dynamic": "PPO_MS dynamic", "ppo_weak": "PPO weak base", "ppo_ms_weak": "PPO_MS weak base"}
 PAPER_METHODS = ("ppo", "ppo_ms")  # the paper's figures; the study's questions get a figure of their own
 UNPAIRED = ("ppo_ms_dynamic",)  # their runs share only the first iteration with PPO's of the seed: not pairs
-# The declared tests (README): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS pairs, else
-# PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from default_rng(TEST_SEED)
-EXACT_MAX_PAIRS, PERMUTATIONS, TEST_RESAMPLES, TEST_SEED, ALPHA, TIE = 16, 100_000, 10_000, 0, 0.05, 1e-9
 def markers(block="results"):
     """The README lines that enclose a generated block: one block per study (results, results-5m, ...)."""
     return f"<!-- {block}:begin -->", f"<!-- {block}:end -->"
@@ -130,6 +130,8 @@ def load_runs(runs_dir):
         run["test_mean"] = run["eval"].get("mean")
         run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval_best")
         run["test_best_mean"] = run["eval_best"].get("mean")
+        run["eval_clean"], run["eval_clean_returns"] = noisy_test(folder, "eval_clean")  # the clean test
+        run["clean_mean"] = run["eval_clean"].get("mean")
         finished.append(run)
     return finished, unfinished
 
@@ -267,83 +269,6 @@ def iqm_cell(values, digits=1):
     return interval(*iqm_ci(values), digits=digits) if len(values) >= MIN_SEEDS else f"n/a (n < {MIN_SEEDS})"
 
 
-# ------------------------------------------------------------------------- statistics (the declared tests)
-def sign_flip_p(d):
-    """Two-sided sign-flip permutation p of mean(d): the share of sign patterns s with |mean(s d)| >=
-    |mean(d)| (ties within TIE count), over all 2^n patterns up to EXACT_MAX_PAIRS pairs, else
-    (1 + hits) / (1 + PERMUTATIONS) over random patterns."""
-    d = np.asarray(d, float)
-    if len(d) <= EXACT_MAX_PAIRS:
-        signs = 1 - 2 * ((np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1)
-        return float(np.mean(np.abs(signs @ d) / len(d) >= abs(d.mean()) - TIE))
-    signs = np.random.default_rng(TEST_SEED).choice([-1.0, 1.0], size=(PERMUTATIONS, len(d)))
-    return float((1 + np.sum(np.abs(signs @ d) / len(d) >= abs(d.mean()) - TIE)) / (1 + PERMUTATIONS))
-
-
-def label_permutation_p(samples):
-    """Two-sided permutation p of the mean over envs of mean(a) - mean(b), samples [(a, b)] one per env: the
-    method labels shuffled within each env, (1 + hits) / (1 + PERMUTATIONS)."""
-    rng = np.random.default_rng(TEST_SEED)
-    stat = np.zeros(PERMUTATIONS)
-    for a, b in samples:
-        pool = rng.permuted(np.tile(np.concatenate([a, b]), (PERMUTATIONS, 1)), axis=1)
-        stat += (pool[:, :len(a)].mean(1) - pool[:, len(a):].mean(1)) / len(samples)
-    observed = np.mean([np.mean(a) - np.mean(b) for a, b in samples])
-    return float((1 + np.sum(np.abs(stat) >= abs(observed) - TIE)) / (1 + PERMUTATIONS))
-
-
-def weighted_mean(strata):
-    return float(sum(w * np.mean(x) for w, x in strata))
-
-
-def bootstrap_ci(strata, reps=TEST_RESAMPLES):
-    """Percentile 95% CI of weighted_mean(strata), strata [(weight, values)], each stratum resampled with
-    replacement on its own: the envs of a pooled test, or the two groups of an unpaired comparison."""
-    rng = np.random.default_rng(TEST_SEED)
-    stat = np.zeros(reps)
-    for w, x in strata:
-        x = np.asarray(x, float)
-        stat += w * x[rng.integers(0, len(x), (reps, len(x)))].mean(1)
-    return tuple(float(v) for v in np.percentile(stat, [2.5, 97.5]))
-
-
-def holm(pvalues):
-    """Holm's step-down adjusted p-values in the given order (None: not a test): the k-th smallest p times
-    (m - k + 1), never below the adjusted p before it, at most 1."""
-    adjusted, running = list(pvalues), 0.0
-    ranked = sorted((p, k) for k, p in enumerate(pvalues) if p is not None)
-    for rank, (p, k) in enumerate(ranked):
-        running = adjusted[k] = max(running, min(1.0, (len(ranked) - rank) * p))
-    return adjusted
-
-
-def scipy_p(test, *samples, **kw):
-    """A scipy.stats test's two-sided p, or None where it is undefined (all differences zero, ...)."""
-    from scipy import stats
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            p = float(getattr(stats, test)(*samples, alternative="two-sided", **kw).pvalue)
-        except ValueError:  # too few runs for it
-            return None
-    return None if np.isnan(p) else p
-
-
-def pooled_test(strata):
-    """The declared pooled test of {env: differences}: n, mean, bootstrap CI (seeds resampled within each
-    env), sign-flip p, pairs above 0."""
-    d = np.concatenate(list(strata.values()))
-    ci = bootstrap_ci([(len(x) / len(d), x) for x in strata.values()])
-    return {"n": len(d), "mean": float(d.mean()), "ci": ci, "p": sign_flip_p(d), "above": int(np.sum(d > 0))}
-
-
-def outcome(p_adjusted, mean, name):
-    """A test's result: it passes when its Holm-adjusted p is below ALPHA, in the direction of its mean."""
-    if p_adjusted is None:
-        return "n/a"
-    return f"passes: {name} {'higher' if mean > 0 else 'lower'}" if p_adjusted < ALPHA else "does not pass"
-
-
 # ----------------------------------------------------------------------------- groups
 def key_of(run):
     return run["env_id"], run.get("exp_name", "?"), run.get("std_preset", "standard")
@@ -386,40 +311,11 @@ def label(exp_name, preset):
     return name if preset == "standard" else f"{name} ({preset})"
 
 
-def base_of(key):
-    """The PPO group a PPO_MS variant is compared with (same env and preset), or None."""
-    env, name, preset = key
-    if not name.startswith("ppo_ms"):
-        return None
-    return env, "ppo_weak" if name.endswith("_weak") else "ppo", preset
-
-
-def scored(group, score):
-    """The group's runs that have the score (all of them for score None)."""
-    return [r for r in group if score is None or r.get(score) is not None]
-
-
 def paper_value(key, score):
     env, name, preset = key
     if name not in PAPER_METHODS or preset != "standard":
         return None
     return PAPER.get(score, {}).get(env, (None, None))[name == "ppo_ms"]
-
-
-def values_of(groups, key, score):
-    return [r[score] for r in scored(groups.get(key, []), score)]
-
-
-def scale(groups, env, preset, score, how="normalised"):
-    """What a difference on env is divided by: normalised, PPO's mean for this score minus the random return
-    (the normalised score's unit: PPO 1, random 0); standardised, the std (ddof 1) of PPO's seeds. None where
-    it is undefined or zero."""
-    x = values_of(groups, (env, "ppo", preset), score)
-    if how == "normalised":
-        value = np.mean(x) - RANDOM_RETURN[env] if x and env in RANDOM_RETURN else None
-    else:
-        value = np.std(x, ddof=1) if len(x) > 1 else None
-    return float(value) if value else None
 
 
 def matrix(groups, keys, score, normalise=False):
@@ -447,38 +343,6 @@ def fullest(groups, keys):
     """The keys whose group has the most seeds: an average over envs leaves out an env still filling up."""
     counts = {k: len({r["seed"] for r in groups[k]}) for k in keys}
     return [k for k in keys if counts[k] == max(counts.values(), default=0)]
-
-
-def paired_differences(groups, key, score):
-    """The group's score minus its PPO's of the same seed, for each seed both have ([] for PPO itself)."""
-    base = {r["seed"]: r[score] for r in scored(groups.get(base_of(key), []), score)}
-    return [r[score] - base[r["seed"]] for r in scored(groups[key], score) if r["seed"] in base]
-
-
-def compared(groups, name, preset):
-    """The keys (env, name, preset) of a variant's groups that have runs and a base group to compare with."""
-    return [k for k in groups if k[1:] == (name, preset) and groups[k] and base_of(k) in groups]
-
-
-def pooled_differences(groups, name, preset, score, how="normalised"):
-    """{env: the paired differences divided by scale()}, over the envs with pairs and a scale."""
-    out = {}
-    for key in compared(groups, name, preset):
-        d, unit = paired_differences(groups, key, score), scale(groups, key[0], preset, score, how)
-        if d and unit:
-            out[key[0]] = np.array(d) / unit
-    return out
-
-
-def normalised_groups(groups, name, preset, score):
-    """{env: (the variant's values, PPO's values) divided by the normalised scale}: unpaired samples."""
-    out = {}
-    for key in compared(groups, name, preset):
-        a, b = (values_of(groups, k, score) for k in (key, base_of(key)))
-        unit = scale(groups, key[0], preset, score)
-        if a and b and unit:
-            out[key[0]] = (np.array(a) / unit, np.array(b) / unit)
-    return out
 
 
 # ----------------------------------------------------------------------------- tables
@@ -511,18 +375,6 @@ def improvement_cell(groups, keys, score):
         return "n/a"
     p = improvement(x, y, min(len(x), len(y)) >= MIN_SEEDS)
     return fmt(p[0], 2) if p[1] is None else interval(*p, digits=2)
-
-
-def primaries(tests):
-    """How many primary tests the study has: Holm's family."""
-    return sum(tests.get(s) is not None for s in PRIMARY)
-
-
-def adjusted(tests):
-    """{score: Holm-adjusted p}: over the primary scores together; any other score is a family of its own."""
-    p = {s: t["p"] if t else None for s, t in tests.items()}
-    primary = dict(zip(PRIMARY, holm([p.get(s) for s in PRIMARY])))
-    return {s: primary[s] if s in PRIMARY else p[s] for s in tests}
 
 
 def names_of(name, preset):
@@ -567,17 +419,21 @@ def primary_tables(groups, name, preset):
              f"bootstrap, seeds resampled within each env ({TEST_RESAMPLES:,} resamples, seed {TEST_SEED}). "
              f"Holm over the {primaries(tests)} primary tests; a test passes when its Holm-adjusted p < "
              f"{ALPHA}. "
-             "The AUC's test is secondary, a family of its own.", "",
+             "The AUC's test is secondary, a family of its own."
+             + (" The clean test (the agent alone on un-noised states) is a primary test in a family of its "
+                "own, its d divided by PPO's mean final training return minus the random return." if
+                tests.get("clean_mean") else ""), "",
              *header("score", "test", "pairs", "mean of d [95% CI]", "pairs above 0", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
     lines += pooled_rows(groups, name, preset, tests, holm_p, strata, what,
-                         role=lambda s: ["primary" if s in PRIMARY else "secondary"])
+                         role=lambda s: ["primary" if s in PRIMARY else "primary, own family" if s in OWN_FAMILY
+                                         else "secondary"])
     wilcoxon = {}
-    for s in PRIMARY:
+    for s in PRIMARY + OWN_FAMILY:
         d = np.concatenate(list(strata[s].values())) if strata[s] else np.zeros(0)
         p = scipy_p("wilcoxon", d) if len(d) else None
         wilcoxon[s] = None if p is None else {"n": len(d), "p": p, "mean": d.mean(), "median": np.median(d)}
-    standardised = {s: pooled_differences(groups, name, preset, s, "standardised") for s in PRIMARY}
+    standardised = {s: pooled_differences(groups, name, preset, s, "standardised") for s in PRIMARY + OWN_FAMILY}
     checks = {"sign-flip, standardised differences": {s: pooled_test(x) if x else None
                                                       for s, x in standardised.items()},
               "Wilcoxon signed-rank, d": wilcoxon}
@@ -599,15 +455,6 @@ def primary_tables(groups, name, preset):
     return lines, robust
 
 
-def unpaired_pooled_test(samples):
-    """{env: (a, b)} normalised: the mean over envs of mean(a) - mean(b), its CI (each group of each env
-    resampled on its own) and its label-permutation p."""
-    pairs = list(samples.values())
-    strata = [(sign / len(pairs), x) for a, b in pairs for sign, x in ((1.0, a), (-1.0, b))]
-    return {"n": f"{sum(len(a) for a, _ in pairs)} vs {sum(len(b) for _, b in pairs)}",
-            "mean": weighted_mean(strata), "ci": bootstrap_ci(strata), "p": label_permutation_p(pairs)}
-
-
 def secondary_table(groups, name, preset):
     """The declared secondary test of an unpaired variant (the dynamic threshold) against PPO, pooled."""
     samples = {s: normalised_groups(groups, name, preset, s) for s in SCORES}
@@ -623,7 +470,8 @@ def secondary_table(groups, name, preset):
              f"own ({TEST_RESAMPLES:,} resamples); p: the method labels shuffled within each env "
              f"({PERMUTATIONS:,} times, seed {TEST_SEED}). Holm over the "
              f"{primaries(tests)} scores as above (the "
-             "AUC: its own); a secondary test, never a primary claim.", "",
+             "AUC: its own" + (", the clean test: its own" if tests.get("clean_mean") else "") + "); a "
+             "secondary test, never a primary claim.", "",
              *header("score", "seeds", "mean difference [95% CI]", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
     lines += pooled_rows(groups, name, preset, tests, holm_p, samples, what)
@@ -820,7 +668,7 @@ def factor_table(groups, seeds):
     if not rows:
         return []
     return ["Eq. 5.1's factor of each PPO_MS run, from its threshold and the best return of the PPO run of "
-            "its seed. The pick (declared in the README before the runs): per env, the highest mean AUC over "
+            "its seed. The pick (declared before the runs): per env, the highest mean AUC over "
             "the factors, a tie to the larger factor. Means over seeds; descriptive.", "",
             *header("env", "factor", "seeds", "final training return", "AUC", "noisy test",
                     "MS active from step"), *rows]
@@ -856,7 +704,8 @@ def agents_table(groups):
                         f"`{path}` |")
     return ["Each agent with its observation normaliser (and, for PPO_MS, MS's weights). Its noisy test "
             "re-runs with `python ppo_ms.py --eval-only --checkpoint PATH --eval-episodes N --output-dir "
-            "/tmp --run-name check` (N: the record's eval.json episodes), and gives its eval.csv again.", "",
+            "/tmp --run-name check` (N: the record's eval.json episodes): its eval.csv again on the machine that made "
+            "it, its mean within the standard error on another (act_check.json checks the agent itself).", "",
             *header("env", "method", "seeds", "path"), *rows] if rows else []
 
 
@@ -1040,6 +889,35 @@ def plot_sweep(groups, path):
     save(fig, path)
 
 
+def plot_clean_against_noisy(groups, path):
+    """Per env: each agent's clean-test mean against its noisy-test mean, one marker per method, the seed
+    beside it; the diagonal: equal scores."""
+    envs = sorted({e for (e, n, p), g in groups.items() if p == "standard" and scored(g, "clean_mean")})
+    if not envs:
+        return
+    fig, axes = pyplot().subplots(1, len(envs), figsize=(4.2 * len(envs), 4.0), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        points = []
+        for k, name in enumerate(n for n in NAMES if scored(groups.get((env, n, "standard"), []), "clean_mean")):
+            runs = [r for r in scored(groups[(env, name, "standard")], "clean_mean") if r["test_mean"] is not None]
+            x, y = [r["test_mean"] for r in runs], [r["clean_mean"] for r in runs]
+            ax.scatter(x, y, s=22, color=f"C{k}", marker="os^D"[k % 4], label=label(name, "standard"), zorder=3)
+            for r in runs:
+                ax.annotate(str(r["seed"]), (r["test_mean"], r["clean_mean"]), fontsize=6, xytext=(3, 2),
+                            textcoords="offset points")
+            points += x + y
+        low, high = min(points), max(points)
+        ax.plot([low, high], [low, high], color="0.5", linestyle="--", linewidth=0.8, label="clean = noisy")
+        ax.set_title(env)
+        ax.set_xlabel("noisy-test mean (the agent alone, noisy states)")
+        ax.set_ylabel("clean-test mean (the agent alone, clean states)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    suptitle(fig, "The agents alone: clean test against noisy test, one point per agent (its mean over "
+             "episodes); numbers: seeds", 4.2 * len(envs))
+    save(fig, path)
+
+
 def budget_label(runs, what):
     """what, with the runs' budget and code version: the Fig. 7 curves come from different studies."""
     budgets = "/".join(f"{b / 1e6:g}M" for b in sorted({r["total_timesteps"] for r in runs}))
@@ -1088,6 +966,7 @@ def draw_figures(runs, out_dir, primary="ppo_ms", baseline=()):
                  path("questions.png"), "The study's questions\n" + band, ["episodic return"],
                  ["episodic_return"], lambda n: n in NAMES)
     plot_profiles(groups, path("profile.png"))
+    plot_clean_against_noisy(groups, path("clean_vs_noisy.png"))
     plot_sweep(groups, path("sweep.png"))
     if baseline:
         plot_baseline(groups, groups_of(baseline), path("greedy_vs_standard.png"))
@@ -1121,7 +1000,7 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
         "threshold equals PPO's of its seed bit for bit until MS activates (results.md's pairing check "
         "tests it): they are analysed as pairs. PPO_MS dynamic's runs share only their first iteration "
         "with PPO's, so they are not pairs and get unpaired statistics. The primary tests and the rule for "
-        "every row: the README's \"The declared tests\"; per-env rows are descriptive.")]
+        "every row: results/README.md, \"The declared tests\"; per-env rows are descriptive.")]
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
     tested = primary != "none"  # tuning seeds (--primary none): the README block is the factor table alone
     presets = sorted({k[2] for k in groups}, key=lambda p: (p != "standard", p))
@@ -1142,6 +1021,9 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
              score_table(groups, "auc", seeds), False),
             ("Table 3: noisy test, one value per agent (its mean over episodes)",
              noise_line(runs) + score_table(groups, "test_mean", seeds), False)]
+    if "clean_mean" in scores_in(groups):
+        out.append(("Clean test: the agent alone on un-noised states, one value per agent",
+                    noise_line(runs, "eval_clean") + score_table(groups, "clean_mean", seeds), False))
     if "test_best_mean" in scores_in(groups):
         out += [("Noisy test of the early-stopped agents (agent_best.pt), one value per agent",
                  noise_line(runs, "eval_best") + score_table(groups, "test_best_mean", seeds), False),
@@ -1275,6 +1157,93 @@ def reference_command(argv):
     return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
 
 
+# The front page's table: every study's declared primary tests, (study, records, variant, preset, page)
+STUDIES = [("1M", "results/1m/runs", "ppo_ms", "standard", "results/1m/README.md"),
+           ("5M", "results/5m/runs", "ppo_ms", "standard", "results/5m/README.md"),
+           ("factor", "results/factor/runs/test", "ppo_ms_tuned", "standard", "results/factor/README.md"),
+           ("greedy", "results/greedy/runs", "ppo_ms", "greedy", "results/greedy/README.md")]
+AFTER_READING = ("1M",)  # the rule came after these records had been read: the outcome is exploratory
+CLAIMS = {"final_avg_return": "PPO_MS reaches a higher training return (Table 2)",
+          "test_mean": "PPO_MS's agent does better on noisy states (Table 3)",
+          "test_best_mean": "MS with early stopping rescues a greedy PPO (Sec. 8)",
+          "clean_mean": "(ours, not the paper's) PPO_MS trains a better agent"}
+MEASURES = {"final_avg_return": "the behaviour policy: last 10 training episodes, actions sampled with the std, "
+                                "5% of them from MS once it is active",
+            "test_mean": "the agent alone: its mean action, on noisy states",
+            "test_best_mean": "the early-stopped agent alone, on noisy states",
+            "clean_mean": "the agent alone: its mean action, on the env's own states"}
+
+
+def study_tests(root=ROOT):
+    """[(study, page, score, pooled differences {env: d}, test, Holm p within the study)] of every study's
+    declared primary tests, from its committed records."""
+    rows = []
+    for study, records, name, preset, page in STUDIES:
+        groups = groups_of(load_runs(os.path.join(root, records))[0])
+        strata = {s: pooled_differences(groups, name, preset, s) for s in PRIMARY + OWN_FAMILY}
+        tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
+        holm_p = adjusted(tests)
+        rows += [(study, page, s, strata[s], tests[s], holm_p[s]) for s in strata if tests[s]]
+    return rows
+
+
+def largest_share(strata):
+    """The env whose pairs give the largest share of the sum of d, and that share."""
+    sums = {env: float(np.sum(d)) for env, d in strata.items()}
+    env = max(sums, key=lambda e: abs(sums[e]))
+    return env, sums[env] / sum(sums.values())
+
+
+def summary_lines(root=ROOT):
+    """The front page's results: one row per declared primary test of every study, then the exploratory
+    re-readings (post hoc): every test under one Holm correction, and the noisy tests on the training
+    return's scale."""
+    rows = study_tests(root)
+    overall = holm([t["p"] for *_, t, _ in rows])
+    lines = ["d: PPO_MS minus PPO of the same env and seed, divided by PPO's mean minus the random return on "
+             "the env (the clean test: by PPO's mean final training return minus the random return), pooled "
+             "over the study's envs; 0 is no effect, +1 is as much again as PPO's score above random. A test "
+             "passes when its Holm-adjusted p (over the study's primary tests) is below 0.05. The largest env's "
+             "share above 100%: the other envs' pairs pull the other way.", "",
+             *header("study", "the paper's claim", "score: what it measures", "mean of d [95% CI]",
+                     "pairs above 0", "Holm p", "result", "exploratory: Holm p over all",
+                     "exploratory: the largest env's share of the sum of d")]
+    for (study, page, s, strata, t, p_holm), p_all in zip(rows, overall):
+        env, share = largest_share(strata)
+        lines.append(f"| [{study}]({page}) | {CLAIMS[s]} | {SHORT[s]}: {MEASURES[s]} | "
+                     f"{interval(t['mean'], t['ci'], 2, '+')} | {t['above']} of {t['n']} | {fmt_p(p_holm)} | "
+                     f"{outcome(p_holm, t['mean'], 'PPO_MS')}{' (rule fixed after reading)' * (study in AFTER_READING)}"
+                     f" | {fmt_p(p_all)} | {env} {share:.0%} |")
+    lines += ["", f"Exploratory, post hoc, no claim: the noisy tests re-read with d divided by PPO's mean final "
+              "training return minus the random return (the clean test's scale), and the dynamic threshold's "
+              "secondary test on that scale; each p as declared for its test, no correction.", "",
+              *header("study", "test", "mean of d [95% CI]", "p", "the largest env's share of the sum of d")]
+    for study, records, name, preset, page in STUDIES[:2]:
+        groups = groups_of(load_runs(os.path.join(root, records))[0])
+        strata = pooled_differences(groups, name, preset, "test_mean", unit_score="final_avg_return")
+        t, (env, share) = pooled_test(strata), largest_share(strata)
+        lines.append(f"| [{study}]({page}) | noisy test, PPO_MS against PPO, paired | "
+                     f"{interval(t['mean'], t['ci'], 2, '+')} | {fmt_p(t['p'])} | {env} {share:.0%} |")
+        dynamic = normalised_groups(groups, "ppo_ms_dynamic", preset, "test_mean", unit_score="final_avg_return")
+        t = unpaired_pooled_test(dynamic)
+        lines.append(f"| [{study}]({page}) | noisy test, PPO_MS dynamic against PPO, unpaired | "
+                     f"{interval(t['mean'], t['ci'], 2, '+')} | {fmt_p(t['p'])} | |")
+    return lines
+
+
+def summary_command(argv):
+    """summary: the front page's table of every study's primary tests (--readme: into its summary block)."""
+    parser = argparse.ArgumentParser(prog="report.py summary")
+    parser.add_argument("--readme")
+    a = parser.parse_args(argv[1:])
+    lines = summary_lines()
+    if a.readme:
+        text = replace_between_markers(a.readme, lines, "summary")
+        with open(a.readme, "w") as f:
+            f.write(text)
+    print("\n".join(lines))
+
+
 def act_check(agent, env_id, seed=12345):
     """An agent's act_check: 16 states of its own un-noised episode from reset(seed) (every 8th of its first
     128 steps) and act() on them, so that a copy of the agent can be checked on any machine."""
@@ -1395,6 +1364,8 @@ def main(argv=None):
             filmstrip_command(argv)
         elif argv and argv[0] == "act-check":
             act_check_command(argv)
+        elif argv and argv[0] == "summary":
+            summary_command(argv)
         else:
             report_command(argv)
     except ReportError as e:

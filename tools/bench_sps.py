@@ -1,6 +1,6 @@
 """Throughput of ppo_ms.py against the env's own stepping speed and against plain PPO.
 
-    OMP_NUM_THREADS=1 python bench_sps.py [--envs Hopper-v4 HalfCheetah-v4] [--repeats 3]
+    OMP_NUM_THREADS=1 python tools/bench_sps.py [--envs Hopper-v4 HalfCheetah-v4] [--repeats 3]
 
 For each env, alternating the configurations in every repeat (median and spread reported):
   raw     the env stepped with random actions through the trainer's own step_envs (the ceiling);
@@ -13,6 +13,8 @@ same first iteration) stopped after 1, which leaves out start-up and warm-up.
 import argparse
 import contextlib
 import io
+import os
+import sys
 import tempfile
 import time
 import warnings
@@ -20,7 +22,8 @@ import warnings
 import numpy as np
 import torch
 
-import ppo_ms
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # ppo_ms.py
+import ppo_ms  # noqa: E402
 
 
 def raw_sps(env_id, steps, warmup=2048):

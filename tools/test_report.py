@@ -16,13 +16,14 @@ import pytest
 import report
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
-HERE = os.path.dirname(os.path.abspath(__file__))
+HERE = os.path.dirname(os.path.abspath(__file__))  # tools/
+ROOT = os.path.dirname(HERE)  # the repository: ppo_ms.py, run_all.sh, results/
 
 
 def run_all(tmp_path, **env):
     env = {**os.environ, "PY": sys.executable, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg",
            "OUT": str(tmp_path / "runs"), "RESULTS": str(tmp_path / "results"), **env}
-    return subprocess.run(["bash", os.path.join(HERE, "run_all.sh")], capture_output=True, text=True,
+    return subprocess.run(["bash", os.path.join(ROOT, "run_all.sh")], capture_output=True, text=True,
                           env=env, timeout=600)
 
 
@@ -204,8 +205,9 @@ def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
     from ppo_ms import threshold_ms
     fresh = tmp_path / "fresh"
     fresh.mkdir()
-    for name in ("ppo_ms.py", "report.py", "run_all.sh", "requirements.txt"):
-        shutil.copy2(os.path.join(HERE, name), fresh / name)
+    (fresh / "tools").mkdir()
+    for name in ("ppo_ms.py", "tools/report.py", "tools/declared_tests.py", "run_all.sh", "requirements.txt"):
+        shutil.copy2(os.path.join(ROOT, name), fresh / name)
     env = {k: v for k, v in os.environ.items() if k not in ("OUT", "RESULTS", "RECORDS")}
     env.update(PY=sys.executable, OMP_NUM_THREADS="1", MPLBACKEND="Agg", QUICK="1")
     bash = lambda line: subprocess.Popen(["bash", "-c", line], cwd=fresh, env=env, stdout=subprocess.PIPE,
@@ -232,8 +234,9 @@ def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
         threshold = threshold_ms(summary("ppo")["best_return"], 0.8)  # from the PPO run of its seed
         assert summary("ppo_ms")["ms_threshold"] == pytest.approx(threshold)
     for name in ("curves.png", "violins.png", "penalty.png", "profile.png", "results.md"):
-        assert (fresh / "results" / name).stat().st_size > 0, name
-    assert "## Primary tests: PPO_MS against PPO" in (fresh / "results" / "results.md").read_text()
+        assert (fresh / "runs_report" / name).stat().st_size > 0, name  # RESULTS: ${OUT}_report
+    assert "## Primary tests: PPO_MS against PPO" in (fresh / "runs_report" / "results.md").read_text()
+    assert not (fresh / "results").exists()  # the studies' pages are not written over
     # resumable: run_all.sh finds every run done, trains none and reports again
     summaries = sorted((fresh / "runs").glob("*/summary.json"))
     written = [path.stat().st_mtime_ns for path in summaries]
@@ -522,7 +525,7 @@ def test_pairing_check_flags_a_pair_that_parts_before_ms_activates(tmp_path):
 
 
 def test_code_line_names_the_newest_of_several_commits(tmp_path):
-    history = subprocess.run(["git", "-C", HERE, "rev-list", "HEAD"], capture_output=True, text=True).stdout
+    history = subprocess.run(["git", "-C", ROOT, "rev-list", "HEAD"], capture_output=True, text=True).stdout
     if len(history.split()) < 3:
         pytest.skip("needs this repository's git history")
     new, _, old = history.split()[:3]
@@ -559,11 +562,11 @@ def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
 
 
 def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_study():
-    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on results/runs_5m: the 5M study's
+    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on results/5m/runs: the 5M study's
     PPO runs, 5 seeds of each paper env at the paper's budget. Code and records cannot drift apart (the table
     holds the records' medians rounded to 0.1, the same on every machine)."""
     import ppo_ms
-    table = report.reference_returns(report.load_runs(os.path.join(HERE, "results", "runs_5m"))[0])
+    table = report.reference_returns(report.load_runs(os.path.join(ROOT, "results", "5m", "runs"))[0])
     assert {env: value for env, (value, _, _) in table.items()} == ppo_ms.REFERENCE_BEST_RETURNS
     assert [(sorted(seeds), budgets) for _, seeds, budgets in table.values()] == [
         (list(range(1, 6)), ["5000000"])] * 4
@@ -896,7 +899,7 @@ def test_run_all_tuned_from_runs_the_picked_factor_instead_of_plain_ppo_ms(tmp_p
     assert len(runs) == 8 and len(tuned) == 4 and not any("--exp-name ppo_ms " in c for c in runs)
     for c in tuned:
         env = re.search(r"--env-id (\S+)", c).group(1)
-        assert (f"f=$({sys.executable} report.py pick-factor --runs tune --env-id {env} --preset standard "
+        assert (f"f=$({sys.executable} tools/report.py pick-factor --runs tune --env-id {env} --preset standard "
                 "--expect-seeds 3 --expect-factors 0.00,0.20,0.40,0.60,0.70,0.80,0.90,0.95 2> ") in c
         assert c.count("--ms-threshold-factor $f") == 1 and c.count("--ppo-best-return $t") == 1
         assert c.index("pick-factor") < c.index("best-return") < c.index("ppo_ms.py")
@@ -983,3 +986,51 @@ def test_the_trained_agents_table_lists_the_seeds_whose_folder_holds_agent_pt(tm
     assert row(table, "Hopper-v4", "PPO") == ["", "Hopper-v4", "PPO", "1-2, 4",
                                               f"`{root}/Hopper-v4__ppo__standard__s<seed>/agent.pt`", ""]
     assert not any(line.startswith("| Hopper-v4 | PPO_MS |") for line in table)
+
+
+# ----------------------------------------------------------------------------- the clean test (5M agents)
+def test_the_clean_test_is_a_family_of_its_own_normalised_by_ppos_training_return(tmp_path):
+    """eval_clean.json's mean is the score; d is divided by PPO's mean final training return minus the random
+    return (not by PPO's clean mean); its p is its own (no Holm with the other primary tests), and the other
+    two primary tests keep their Holm over two; the robustness checks and the figure include it."""
+    rng = np.random.default_rng(3)
+    random, clean = report.RANDOM_RETURN, {}
+    for env, level in (("Hopper-v4", 1000.0), ("HalfCheetah-v4", 3000.0)):
+        for method, shift in (("ppo", 0.0), ("ppo_ms", 0.2)):
+            finals = (level * (1 + shift + rng.normal(0, 0.3, 5))).tolist()
+            fake_group(tmp_path / "runs", env, method, finals)
+            clean[env, method] = 3 * np.array(finals) + rng.normal(0, 50, 5)  # far from the training return
+            for seed, value in enumerate(clean[env, method], start=1):
+                folder = tmp_path / "runs" / f"{env}__{method}__standard__s{seed}"
+                (folder / "eval_clean.csv").write_text(f"episode,return,length\n0,{float(value)!r},10\n")
+                (folder / "eval_clean.json").write_text(json.dumps({"noise": "none", "episodes": 1,
+                                                                    "mean": float(value)}))
+    runs = report.load_runs(str(tmp_path / "runs"))[0]
+    lines = report.write_report(runs, str(tmp_path / "out"), figures=True)[0]
+    finals = {k: np.array([r["final_avg_return"] for r in runs if (r["env_id"], r["exp_name"]) == k])
+              for k in clean}
+    d = np.concatenate([(clean[e, "ppo_ms"] - clean[e, "ppo"]) / (finals[e, "ppo"].mean() - random[e])
+                        for e in ("HalfCheetah-v4", "Hopper-v4")])
+    cells = row(lines, "clean-test mean", "primary, own family", PRIMARY)
+    assert cell_interval(cells[4])[0] == pytest.approx(d.mean(), abs=0.005)
+    assert cells[6] == cells[7] == report.fmt_p(report.sign_flip_p(d))  # its own family: p = Holm p
+    train, noisy = (row(lines, report.SCORES[s], "primary", PRIMARY) for s in ("final_avg_return", "test_mean"))
+    ps = [float(c[6]) for c in (train, noisy)]
+    assert [float(c[7]) for c in (train, noisy)] == pytest.approx(report.holm(ps), abs=1e-4)  # over two
+    assert any(l.startswith("| Wilcoxon signed-rank, d | clean-test mean |") for l in section(lines, ROBUSTNESS))
+    assert (tmp_path / "out" / "clean_vs_noisy.png").stat().st_size > 10000
+    del_clean = tmp_path / "no_clean"
+    shutil.copytree(tmp_path / "runs", del_clean)
+    for path in del_clean.glob("*/eval_clean.*"):
+        path.unlink()
+    without = report_of(del_clean, tmp_path / "out2")
+    assert not any("clean" in l for l in without) and not (tmp_path / "out2" / "clean_vs_noisy.png").exists()
+
+
+def test_the_readme_summary_block_is_the_summary_of_the_committed_records():
+    """The front page's numbers come from the records: its block is `tools/report.py summary`'s output."""
+    with open(os.path.join(ROOT, "README.md")) as f:
+        text = f.read()
+    block = text.split("<!-- summary:begin -->\n")[1].split("<!-- summary:end -->")[0]
+    assert block.splitlines() == report.summary_lines()
+    assert block.count("| [") >= 9  # every study's primary tests

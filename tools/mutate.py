@@ -1,9 +1,9 @@
 """Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, report.py or
 run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl python mutate.py            # every mutant
-    python mutate.py --only 3 7                                 # some of them
-    python mutate.py --check                                    # each mutant's line is in its file once
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
+    python tools/mutate.py --only 3 7                           # some of them
+    python tools/mutate.py --check                              # each mutant's line is in its file once
 
 Each mutant is a copy of the repository in a temporary folder with one line changed; the tests of
 that file run there with `pytest -x` (stop at the first failure): test_ppo_ms.py minus its slowest
@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository, one level up
 LOSS = "loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss"
 V_LOSS = 'v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,'
 PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()'
@@ -147,14 +147,12 @@ MUTANTS = {"ppo_ms.py": [
     ("SIGTERM's handler restored only when the loop ends normally",
      "finally:  # whatever ends the loop, SIGTERM gets its old handler back",
      "else:  # whatever ends the loop, SIGTERM gets its old handler back"),
-], "report.py": [
+], "tools/report.py": [
     ("the IQM's CI is a 50% interval", '{"x": x}, interquartile_mean, reps=BOOTSTRAP_REPS)',
      '{"x": x}, interquartile_mean, reps=BOOTSTRAP_REPS, confidence_interval_size=0.5)'),
     ("P(improvement)'s CI is a 50% interval",
      '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS)',
      '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS, confidence_interval_size=0.5)'),
-    ("the noisy test normalised by PPO's training mean", PPO_VALUES,
-     '    x = values_of(groups, (env, "ppo", preset), "final_avg_return")'),
     ("the factor pick's tie goes to the smaller factor",
      "return max(f for f, m in means.items() if m >= top - TIE)",
      "return min(f for f, m in means.items() if m >= top - TIE)"),
@@ -172,9 +170,6 @@ MUTANTS = {"ppo_ms.py": [
     ("pick-factor without --expect-seeds accepts a factor short of the fullest",
      "need = a.expect_seeds or max((len(rs) for rs in by_factor.values()), default=1)",
      "need = a.expect_seeds or 1"),
-    ("the early-stopped test is not a primary test",
-     'PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")',
-     'PRIMARY = ("final_avg_return", "test_mean")'),
     ("the early-stopped test reads the final agent's eval files",
      'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval_best")',
      'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval")'),
@@ -184,6 +179,17 @@ MUTANTS = {"ppo_ms.py": [
     ("the IQM over envs leaves out a method not in NAMES (the factor test's)",
      "for name in dict.fromkeys([*NAMES, *sorted({k[1] for k in groups})]):  # every method of the study",
      "for name in NAMES:"),
+], "tools/declared_tests.py": [
+    ("the noisy test normalised by PPO's training mean", PPO_VALUES,
+     '    x = values_of(groups, (env, "ppo", preset), "final_avg_return")'),
+    ("the early-stopped test is not a primary test",
+     'PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")',
+     'PRIMARY = ("final_avg_return", "test_mean")'),
+    ("the clean test normalised by PPO's clean mean", 'NORMALISED_BY = {"clean_mean": "final_avg_return"}',
+     "NORMALISED_BY = {}"),
+    ("the clean test in the Holm family of the other primary tests",
+     'PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")',
+     'PRIMARY = ("final_avg_return", "test_mean", "test_best_mean", "clean_mean")'),
 ], "run_all.sh": [
     ("TUNED_FROM runs ppo_ms_tuned without the picked factor",
      """if [ -n "$TUNED_FROM" ]; then job "$env" "$preset" "$seed" ppo_ms_tuned ppo """
@@ -191,9 +197,10 @@ MUTANTS = {"ppo_ms.py": [
      """if [ -n "$TUNED_FROM" ]; then job "$env" "$preset" "$seed" ppo_ms_tuned ppo"""),
 ]}
 SLOW = "not sigint and not through_the_cli and not end_to_end and not readme"
-TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "report.py": ["test_report.py"],
-         "run_all.sh": ["test_report.py"]}
-FILES = ["ppo_ms.py", "test_ppo_ms.py", "report.py", "test_report.py", "run_all.sh", "README.md", "results"]
+TESTS = {"ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"], "tools/report.py": ["tools/test_report.py"],
+         "tools/declared_tests.py": ["tools/test_report.py"],
+         "run_all.sh": ["tools/test_report.py"]}
+FILES = ["ppo_ms.py", "test_ppo_ms.py", "tools", "run_all.sh", "README.md", "results"]
 
 
 def repository_files():
