@@ -1,7 +1,7 @@
 """Tests of ppo_ms.py: the paper's invariants (hypothesis where inputs vary), each step of Alg. 1
 checked inside the trainer's own phases, what one update() learns on a fixed batch, exact values
 against numpy, the files a run writes and their round trips, bad input, noisy testing, videos and
-interruption. `pytest` runs them and test_report.py (README, "Tests": the count and the time)."""
+interruption. `pytest` runs them and tools/test_report.py (README, "Tests and speed")."""
 import copy
 import csv
 import dataclasses
@@ -533,7 +533,7 @@ def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
     # beside the checkpoint when no run name is given
     ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
                  "--eval-noise", "none"])
-    clean = json.loads((tmp_path / "run" / "eval_clean.json").read_text())  # the clean test has files of its own
+    clean = json.loads((tmp_path / "run" / "eval_clean.json").read_text())  # the clean test's own files
     assert clean["noise"] == "none" and not (tmp_path / "run" / "eval.json").exists()
     assert (tmp_path / "run" / "eval_clean.csv").read_text().count("\n") == 3
     # stamped with the evaluating code's version and the training code's (the same file here)
@@ -1338,7 +1338,7 @@ ACT_ATOL = 1e-4
 
 
 def act_gap(agent, check):
-    """The largest |act(state) - recorded action| over an act_check; inf if the agent cannot take the states."""
+    """The largest |act(state) - recorded action| over an act_check; inf if the agent cannot take them."""
     try:
         actions = agent.act(np.asarray(check["states"], np.float32))
     except RuntimeError:  # another env's agent: the sizes do not fit
@@ -1360,20 +1360,21 @@ def test_every_committed_agent_acts_as_its_act_check_records():
     """Portable: states and actions recorded on one machine, act() recomputed here within ACT_ATOL."""
     paths = committed_agents()
     assert len(paths) == 60
-    gaps = {os.path.basename(os.path.dirname(p)): act_gap(ppo_ms.load_agent(p)[0], act_check_of(p)) for p in paths}
+    gaps = {os.path.basename(os.path.dirname(p)): act_gap(ppo_ms.load_agent(p)[0], act_check_of(p))
+            for p in paths}
     assert max(gaps.values()) < ACT_ATOL, {name: gap for name, gap in gaps.items() if gap >= ACT_ATOL}
 
 
 def test_the_act_check_holds_under_another_kernel_mode():
-    """MKL's reproducibility mode changes how the matrix kernels round (the old exact test failed under it)."""
+    """MKL's reproducibility mode changes how the kernels round (the old exact test failed under it)."""
     code = ("import glob, json, os, sys, numpy as np, ppo_ms\n"
             "paths = sorted(glob.glob('results/**/agent.pt', recursive=True))\n"
             "checks = [json.load(open(os.path.join(os.path.dirname(p), 'act_check.json'))) for p in paths]\n"
             "print(max(float(np.abs(ppo_ms.load_agent(p)[0].act(np.asarray(c['states'], np.float32))"
             " - np.asarray(c['actions'])).max()) for p, c in zip(paths, checks)))")
     for mode in ("COMPATIBLE", "AVX2"):
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE, timeout=120,
-                           env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"})
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE,
+                           timeout=120, env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"})
         assert r.returncode == 0, r.stderr
         assert float(r.stdout) < ACT_ATOL
 

@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 
 # Mean episode return of uniform random actions (env.action_space.sample()), 100 episodes, gymnasium 1.4:
-#   python report.py random-return --env-id ENV --episodes 100 --seed 0
+#   python tools/report.py random-return --env-id ENV --episodes 100 --seed 0
 # Ant-v4's random episodes end early (139 steps on average) when the torso leaves the healthy height range.
 RANDOM_RETURN = {"Hopper-v4": 17.67, "HalfCheetah-v4": -282.49, "BipedalWalker-v3": -102.82, "Ant-v4": -46.95}
 # The declared primary tests, Holm over those a study has (the early-stopped agents' test: the greedy
@@ -21,8 +21,8 @@ PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")
 # training return (fixed before its data existed; its own scale would be PPO's clean mean)
 OWN_FAMILY = ("clean_mean",)
 NORMALISED_BY = {"clean_mean": "final_avg_return"}
-# The declared tests (README): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS pairs, else
-# PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from default_rng(TEST_SEED)
+# The declared tests (results/README.md): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS
+# pairs, else PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from default_rng(TEST_SEED)
 EXACT_MAX_PAIRS, PERMUTATIONS, TEST_RESAMPLES, TEST_SEED, ALPHA, TIE = 16, 100_000, 10_000, 0, 0.05, 1e-9
 
 
@@ -72,7 +72,8 @@ def pooled_differences(groups, name, preset, score, how="normalised", unit_score
     """{env: the paired differences divided by scale()}, over the envs with pairs and a scale."""
     out = {}
     for key in compared(groups, name, preset):
-        d, unit = paired_differences(groups, key, score), scale(groups, key[0], preset, score, how, unit_score)
+        d = paired_differences(groups, key, score)
+        unit = scale(groups, key[0], preset, score, how, unit_score)
         if d and unit:
             out[key[0]] = np.array(d) / unit
     return out

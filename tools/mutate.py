@@ -30,7 +30,7 @@ PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
 MS_LOSS = "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
-PPO_VALUES = '    x = values_of(groups, (env, "ppo", preset), score)'
+PPO_VALUES = '    x = values_of(groups, (env, "ppo", preset), unit_score)'
 # {file: [(what the bug is, a line of the file, what it becomes)]}
 MUTANTS = {"ppo_ms.py": [
     ("Eq. 4.2: MS never draws an action",

@@ -426,14 +426,15 @@ def primary_tables(groups, name, preset):
              *header("score", "test", "pairs", "mean of d [95% CI]", "pairs above 0", "p", "Holm p", "result",
                      f"P({what} > {base}), unpaired, mean over envs [95% CI]")]
     lines += pooled_rows(groups, name, preset, tests, holm_p, strata, what,
-                         role=lambda s: ["primary" if s in PRIMARY else "primary, own family" if s in OWN_FAMILY
-                                         else "secondary"])
+                         role=lambda s: ["primary" if s in PRIMARY else
+                                         "primary, own family" if s in OWN_FAMILY else "secondary"])
     wilcoxon = {}
     for s in PRIMARY + OWN_FAMILY:
         d = np.concatenate(list(strata[s].values())) if strata[s] else np.zeros(0)
         p = scipy_p("wilcoxon", d) if len(d) else None
         wilcoxon[s] = None if p is None else {"n": len(d), "p": p, "mean": d.mean(), "median": np.median(d)}
-    standardised = {s: pooled_differences(groups, name, preset, s, "standardised") for s in PRIMARY + OWN_FAMILY}
+    standardised = {s: pooled_differences(groups, name, preset, s, "standardised")
+                    for s in PRIMARY + OWN_FAMILY}
     checks = {"sign-flip, standardised differences": {s: pooled_test(x) if x else None
                                                       for s, x in standardised.items()},
               "Wilcoxon signed-rank, d": wilcoxon}
@@ -633,7 +634,7 @@ def factor_runs(groups, env, preset="standard"):
 
 
 def picked_factor(by_factor):
-    """The declared pick (README) among factor_runs' {factor: runs}: the factor with the highest mean AUC over
+    """The declared pick (results/README.md) among factor_runs' {factor: runs}: the highest mean AUC over
     its runs; a tie (within TIE) goes to the larger factor. None with fewer than two factors."""
     means = {f: np.mean([r["auc"] for r in rs]) for f, rs in by_factor.items()}
     if len(means) < 2:

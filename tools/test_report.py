@@ -485,7 +485,7 @@ def test_filmstrip_of_a_video(tmp_path):
 
 
 def test_run_all_counts_committed_records_as_finished(tmp_path):
-    """A new machine has results/runs but no runs/: the recorded PPO run is not run again, and its
+    """A new machine has the committed records but no runs/: the recorded PPO run is not run again, and its
     partner takes its threshold from the record."""
     records = tmp_path / "records"
     name = "Hopper-v4__ppo__standard__s1"
