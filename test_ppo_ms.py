@@ -1366,17 +1366,14 @@ def test_every_committed_agent_acts_as_its_act_check_records():
 
 
 def test_the_act_check_holds_under_another_kernel_mode():
-    """MKL's reproducibility mode changes how the kernels round (the old exact test failed under it)."""
-    code = ("import glob, json, os, sys, numpy as np, ppo_ms\n"
-            "paths = sorted(glob.glob('results/**/agent.pt', recursive=True))\n"
-            "checks = [json.load(open(os.path.join(os.path.dirname(p), 'act_check.json'))) for p in paths]\n"
-            "print(max(float(np.abs(ppo_ms.load_agent(p)[0].act(np.asarray(c['states'], np.float32))"
-            " - np.asarray(c['actions'])).max()) for p, c in zip(paths, checks)))")
+    """MKL's reproducibility mode changes how the kernels round (the old exact test failed under it): the
+    check above, run again in a process under each of two other modes."""
+    check = f"{os.path.abspath(__file__)}::test_every_committed_agent_acts_as_its_act_check_records"
     for mode in ("COMPATIBLE", "AVX2"):
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE,
-                           timeout=120, env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"})
-        assert r.returncode == 0, r.stderr
-        assert float(r.stdout) < ACT_ATOL
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", check],
+                           capture_output=True, text=True, cwd=HERE, timeout=300,
+                           env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"})
+        assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout + r.stderr
 
 
 def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):

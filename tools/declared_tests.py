@@ -181,6 +181,14 @@ def primaries(tests):
     return sum(tests.get(s) is not None for s in PRIMARY)
 
 
+def pooled_tests(groups, name, preset, scores):
+    """The declared pooled tests of a paired variant against PPO: ({score: {env: d}}, {score: test},
+    {score: Holm-adjusted p})."""
+    strata = {s: pooled_differences(groups, name, preset, s) for s in scores}
+    tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
+    return strata, tests, adjusted(tests)
+
+
 def adjusted(tests):
     """{score: Holm-adjusted p}: over the primary scores together; any other score (the AUC, the clean test)
     is a family of its own."""

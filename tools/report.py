@@ -34,7 +34,8 @@ from declared_tests import (ALPHA, EXACT_MAX_PAIRS, OWN_FAMILY, PERMUTATIONS, PR
                             TEST_RESAMPLES,
                             TEST_SEED, TIE, adjusted, base_of, bootstrap_ci, compared, holm, label_permutation_p,
                             normalised_groups, outcome, paired_differences, pooled_differences, pooled_test,
-                            primaries, scale, scipy_p, scored, sign_flip_p, unpaired_pooled_test, values_of,
+                            pooled_tests, primaries, scale, scipy_p, scored, sign_flip_p, unpaired_pooled_test,
+                            values_of,
                             weighted_mean)
 
 MIN_SEEDS = 5  # fewer seeds: no IQM, no CI
@@ -405,12 +406,10 @@ def pooled_rows(groups, name, preset, tests, holm_p, envs, what, role=lambda sco
 def primary_tables(groups, name, preset):
     """The declared pooled tests of a paired variant against PPO on normalised differences, and the
     robustness check of the normalisation: (primary table, robustness table)."""
-    strata = {s: pooled_differences(groups, name, preset, s) for s in SCORES}
+    strata, tests, holm_p = pooled_tests(groups, name, preset, SCORES)
     if not any(strata.values()):
         return [], []
     what, base = names_of(name, preset)
-    tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
-    holm_p = adjusted(tests)
     envs = ", ".join(sorted(set().union(*strata.values())))
     lines = [f"{what} minus {base} of the same seed, divided by {base}'s mean minus the random return on the "
              f"env (d, the normalised score's difference: {base} 1, random 0), pooled over {envs}. p: "
@@ -1175,15 +1174,12 @@ MEASURES = {"final_avg_return": "the behaviour policy: last 10 training episodes
             "clean_mean": "the agent alone: its mean action, on the env's own states"}
 
 
-def study_tests(root=ROOT):
+def study_tests(groups_by_study):
     """[(study, page, score, pooled differences {env: d}, test, Holm p within the study)] of every study's
-    declared primary tests, from its committed records."""
+    declared primary tests."""
     rows = []
-    for study, records, name, preset, page in STUDIES:
-        groups = groups_of(load_runs(os.path.join(root, records))[0])
-        strata = {s: pooled_differences(groups, name, preset, s) for s in PRIMARY + OWN_FAMILY}
-        tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
-        holm_p = adjusted(tests)
+    for study, _, name, preset, page in STUDIES:
+        strata, tests, holm_p = pooled_tests(groups_by_study[study], name, preset, PRIMARY + OWN_FAMILY)
         rows += [(study, page, s, strata[s], tests[s], holm_p[s]) for s in strata if tests[s]]
     return rows
 
@@ -1199,7 +1195,9 @@ def summary_lines(root=ROOT):
     """The front page's results: one row per declared primary test of every study, then the exploratory
     re-readings (post hoc): every test under one Holm correction, and the noisy tests on the training
     return's scale."""
-    rows = study_tests(root)
+    groups_by_study = {study: groups_of(load_runs(os.path.join(root, records))[0])
+                       for study, records, *_ in STUDIES}  # every study's committed records, read once
+    rows = study_tests(groups_by_study)
     overall = holm([t["p"] for *_, t, _ in rows])
     lines = ["d: PPO_MS minus PPO of the same env and seed, divided by PPO's mean minus the random return on "
              "the env (the clean test: by PPO's mean final training return minus the random return), pooled "
@@ -1219,8 +1217,8 @@ def summary_lines(root=ROOT):
               "training return minus the random return (the clean test's scale), and the dynamic threshold's "
               "secondary test on that scale; each p as declared for its test, no correction.", "",
               *header("study", "test", "mean of d [95% CI]", "p", "the largest env's share of the sum of d")]
-    for study, records, name, preset, page in STUDIES[:2]:
-        groups = groups_of(load_runs(os.path.join(root, records))[0])
+    for study, _, name, preset, page in STUDIES[:2]:
+        groups = groups_by_study[study]
         strata = pooled_differences(groups, name, preset, "test_mean", unit_score="final_avg_return")
         t, (env, share) = pooled_test(strata), largest_share(strata)
         lines.append(f"| [{study}]({page}) | noisy test, PPO_MS against PPO, paired | "
