@@ -1,17 +1,21 @@
 """PPO with Model-Support (PPO_MS), in one file.
 
-Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support". CleanRL's
-continuous PPO plus Model-Support (MS), a copy of the actor trained by MSE on the state-action pairs of
-high-return episodes (Eq. 4.1), which draws a share 1 - p of the actions (Eq. 4.2); the clipped objective
-takes the ratio against that mixture (Eq. 4.3-4.4). Both sample with one fixed, decaying std (Table 1). The
-agent is tested on noisy states (Sec. 7). Comments cite the README's "Implementation details" as "detail N".
+Paper: "Towards Optimizing Proximal Policy Optimization PPO through Supervised Model-Support".
+CleanRL's continuous PPO plus Model-Support (MS): a copy of the actor, trained by MSE on the
+state-action pairs of high-return episodes (Eq. 4.1), draws a share 1 - p of the actions
+(Eq. 4.2), and the clipped objective takes its ratio against that mixture (Eq. 4.3-4.4). Both
+sample with one fixed, decaying std (Table 1). After training the agent alone is tested on
+noisy states (Sec. 7). Comments cite the README's "Implementation details" as "detail N".
 
-    python ppo_ms.py --env-id Ant-v4 --ms-threshold-factor 0.8    # PPO_MS
-    python ppo_ms.py --env-id Ant-v4 --no-ms                      # plain PPO, same seed
-    python ppo_ms.py --eval-only --checkpoint runs/<run> --eval-episodes 500   # noisy test of its agent.pt
+    python ppo_ms.py --env-id Ant-v4 --ms-threshold-factor 0.8   # PPO_MS
+    python ppo_ms.py --env-id Ant-v4 --no-ms                     # plain PPO, same seed
+    python ppo_ms.py --eval-only --checkpoint runs/<run>         # noisy test of its agent.pt
 """
+
+import contextlib
 import csv
 import hashlib
+import io
 import json
 import math
 import os
@@ -25,33 +29,41 @@ import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
 import tyro
 
-# Eq. 5.1's PPO_BestReturn per paper env without --ms-threshold, --ppo-best-return or dynamic mode: the
-# median of 5 --no-ms runs' best episodes at the paper's 5M steps (README, "The threshold table").
-REFERENCE_BEST_RETURNS = {"Ant-v4": 5398.5, "BipedalWalker-v3": 312.0, "HalfCheetah-v4": 9709.3,
-                          "Hopper-v4": 3960.5}
+# Eq. 5.1's PPO_BestReturn per env, used without --ms-threshold, --ppo-best-return or dynamic mode:
+# the median of 5 --no-ms runs' best episodes at the paper's 5M steps (README, "The threshold table").
+REFERENCE_BEST_RETURNS = {
+    "Ant-v4": 5398.5,
+    "BipedalWalker-v3": 312.0,
+    "HalfCheetah-v4": 9709.3,
+    "Hopper-v4": 3960.5,
+}
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}
 MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (detail 6)
 TRACKING_CAMERA = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Swimmer", "Walker2d")  # MuJoCo's "track"
 
+
 @dataclass
 class Args:
-    exp_name: str = "ppo_ms"  # the name of this experiment (part of the default run name)
-    seed: int = 1  # seed of torch, numpy, the envs; MS uses its own generator seeded from it
+    # --- the run
+    exp_name: str = "ppo_ms"  # the name of this experiment, part of the default run name
+    seed: int = 1  # seed of torch, numpy and the envs; MS uses its own generator seeded from it
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
     output_dir: str = "runs"  # folder holding the run folders
-    run_name: Optional[str] = None  # run folder name (default {env_id}__{exp_name}__{seed}__{unix time})
+    run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
     progress: bool = True  # show a progress bar
-    env_id: Optional[str] = None  # gymnasium id, Box actions (default Hopper-v4; --eval-only: the saved one)
-    total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (in whole rollouts)
+    env_id: str | None = None  # gymnasium id, Box actions; None: Hopper-v4 (--eval-only: the saved env)
+    # --- PPO (CleanRL's defaults where the paper is silent)
+    total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (spent in whole rollouts)
     learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
     num_envs: int = 1  # parallel envs
     num_steps: int = 2048  # steps per env per rollout
@@ -65,58 +77,69 @@ class Args:
     clip_vloss: bool = True  # clip the value loss as CleanRL does
     ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)
     vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4), on 0.5 * MSE: an effective 0.25 (detail 2)
-    max_grad_norm: float = 0.5  # gradient-norm clip (agent and MS)
-    target_kl: Optional[float] = None  # stop the epochs early past this approximate KL
+    max_grad_norm: float = 0.5  # gradient-norm clip of the agent and of MS
+    target_kl: float | None = None  # stop the epochs early past this approximate KL; None: never
     norm_obs: bool = True  # normalise observations by running statistics kept inside the model
     norm_reward: bool = True  # scale rewards by the running std of the discounted return
+    # --- the fixed std of Table 1
     std_preset: Literal["standard", "greedy"] = "standard"  # std schedule of Table 1
-    std_init: Optional[float] = None  # initial std (overrides the preset)
-    std_decay_rate: Optional[float] = None  # std decrement per decay period (overrides the preset)
-    std_decay_freq: Optional[int] = None  # env steps per decay period (overrides the preset)
-    std_min: Optional[float] = None  # minimum std (overrides the preset)
+    std_init: float | None = None  # initial std; None: the preset's
+    std_decay_rate: float | None = None  # std decrement per decay period; None: the preset's
+    std_decay_freq: int | None = None  # env steps per decay period; None: the preset's
+    std_min: float | None = None  # minimum std; None: the preset's
+    # --- Model-Support
     ms: bool = True  # use Model-Support (--no-ms is plain PPO)
     ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
     ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
-    ms_threshold: Optional[float] = None  # absolute threshold_MS (wins over everything else)
-    ppo_best_return: Optional[str] = None  # Eq. 5.1's PPO best: number or PPO run folder (default: table)
+    ms_threshold: float | None = None  # absolute threshold_MS, which wins over every other source
+    ppo_best_return: str | None = None  # Eq. 5.1's PPO best: number or PPO run folder; None: the table
     ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far
     ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
     behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawer's
-    penalty_coef: float = 0.0  # weight of the penalty of Eq. 4.5 in the loss (0: logged only)
-    eval_episodes: int = 10  # noisy-test episodes after training (the paper uses 500; 0: no test)
+    penalty_coef: float = 0.0  # weight of Eq. 4.5's penalty in the loss (0: logged only)
+    # --- the test (Sec. 7) and the saved agent
+    eval_episodes: int = 10  # test episodes after training (the paper uses 500; 0: no test)
     eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7; none: the clean test, eval_clean.*
     eval_seed: int = 12345  # seed of the test's envs and noise
     eval_only: bool = False  # only test the agent of --checkpoint
-    checkpoint: Optional[str] = None  # agent.pt (or its run folder) to test with --eval-only
-    save_best: bool = False  # also keep agent_best.pt, the agent at its best average training return
+    checkpoint: str | None = None  # agent.pt, or its run folder, to test with --eval-only
+    save_best: bool = False  # also keep agent_best.pt, the agent at its best 10-episode training return
     capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
     video_episodes: int = 3  # how many of the test's episodes --capture-video records
 
+
 class UsageError(Exception):
     """Bad input: main() prints `error: <message>` and exits with code 2."""
+
 
 # ----------------------------------------------------------------------------- the maths
 def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
     """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps."""
     return max(std_min, round(std_init - decay_rate * (step // decay_freq), 6))
 
+
 def threshold_ms(best_return, factor):
     """Eq. 5.1: factor * best for best >= 0; never above best when best < 0."""
     return best_return - (1.0 - factor) * abs(best_return)
+
 
 def gaussian_logprob(action, mean, std):
     """log N(action; mean, std^2 I), summed over action dims."""
     z = (action - mean) / std
     return (-0.5 * z * z - math.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
+
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
     """Eq. 4.2-4.3, the behaviour policy's log-density: mixture, log(p N(a; mu_agent) + (1 - p)
     N(a; mu_ms)); selected, the log-density of the policy that drew the action."""
-    agent_lp, ms_lp = gaussian_logprob(action, agent_mean, std), gaussian_logprob(action, ms_mean, std)
+    agent_lp = gaussian_logprob(action, agent_mean, std)
+    ms_lp = gaussian_logprob(action, ms_mean, std)
     if mode == "selected":
         return torch.where(use_agent, agent_lp, ms_lp)
-    log_p, log_1mp = math.log(p) if p > 0 else -math.inf, math.log1p(-p) if p < 1 else -math.inf
+    log_p = math.log(p) if p > 0 else -math.inf  # p = 0 or 1: one of the two terms drops out
+    log_1mp = math.log1p(-p) if p < 1 else -math.inf
     return torch.logsumexp(torch.stack([agent_lp + log_p, ms_lp + log_1mp]), dim=0)
+
 
 def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     """Eq. 4.4 (Eq. 3.2 with the ratio of Eq. 4.3), as a loss to minimise. Returns (loss, log-ratio)."""
@@ -125,12 +148,14 @@ def clipped_policy_loss(logprob, behavior_lp, advantages, clip_coef):
     surrogate = torch.min(ratio * advantages, ratio.clamp(1 - clip_coef, 1 + clip_coef) * advantages)
     return -surrogate.mean(), log_ratio
 
+
 def ratio_stats(log_ratio, ms_drawn, clip_coef):
     """CleanRL's approximate KL from the log-ratio; Table 4's clipped samples, [agent's, MS's] (detail 9)."""
     ratio = log_ratio.exp()
     is_clipped = (ratio - 1).abs() > clip_coef
     counts = torch.stack([(is_clipped & ~ms_drawn).sum(), (is_clipped & ms_drawn).sum()])
     return ((ratio - 1) - log_ratio).mean(), counts
+
 
 def value_loss(new_value, old_value, returns, clip_coef, clip):
     """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does."""
@@ -140,18 +165,22 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
         loss = torch.max(loss, (clipped - returns) ** 2)
     return 0.5 * loss.mean()
 
+
 def penalty(actor_mean, actions, behavior_mean):
     """Eq. 4.5's L^E (behaviour actions against the actor's means) and its std-free part (detail 11)."""
     return ((actor_mean - actions) ** 2).mean(), ((actor_mean - behavior_mean) ** 2).mean()
 
+
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
     """GAE over [T, N] arrays; next_values[t] is V of the state step t reached, dones[t] cuts the sum."""
-    advantages, last = np.zeros_like(rewards), np.zeros_like(rewards[0])
+    advantages = np.zeros_like(rewards)
+    last = np.zeros_like(rewards[0])
     for t in reversed(range(len(rewards))):
         delta = rewards[t] + gamma * next_values[t] - values[t]
         last = delta + gamma * gae_lambda * (1.0 - dones[t]) * last
         advantages[t] = last
     return advantages, advantages + values
+
 
 def perturb_state(state, rng, noise):
     """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
@@ -159,57 +188,79 @@ def perturb_state(state, rng, noise):
         return state
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
-    use_add = rng.random((len(state), 1)) < 0.5 if noise == "mixed" else noise == "add"
+    if noise == "mixed":
+        use_add = rng.random((len(state), 1)) < 0.5
+    else:
+        use_add = noise == "add"
     return np.where(use_add, added, multiplied)
+
 
 def merge_moments(mean, var, count, batch_mean, batch_var, batch_count):
     """Running mean/var update from a batch's moments (Chan et al.); numpy or torch."""
-    delta, total = batch_mean - mean, count + batch_count
+    delta = batch_mean - mean
+    total = count + batch_count
     m2 = var * count + batch_var * batch_count + delta**2 * count * batch_count / total
     return mean + delta * batch_count / total, m2 / total, total
+
 
 # ----------------------------------------------------------------------------- networks and Dataset_MS
 class ObsNormalizer(nn.Module):
     """Running mean/var of raw observations, inside the model and shared by all nets (detail 3)."""
+
     def __init__(self, obs_dim, enabled=True):
         super().__init__()
         self.enabled = enabled
         self.register_buffer("mean", torch.zeros(obs_dim))
         self.register_buffer("var", torch.ones(obs_dim))
         self.register_buffer("count", torch.tensor(1e-4))
+
     def update(self, raw_obs):
-        moments = raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs)
-        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *moments)
+        batch_moments = raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs)
+        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *batch_moments)
+
     def forward(self, raw_obs):
         if not self.enabled:
             return raw_obs
         return ((raw_obs - self.mean) / torch.sqrt(self.var + 1e-8)).clamp(-10.0, 10.0)
 
+
 def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
     """Sec. 4: three Linear layers (64-64 hidden), a Tanh after each but the critic's output."""
+
     def linear(n_in, n_out, std=math.sqrt(2)):
         layer = nn.Linear(n_in, n_out)
         nn.init.orthogonal_(layer.weight, std, generator=generator)
         nn.init.zeros_(layer.bias)
         return layer
+
     layers = [linear(obs_dim, 64), nn.Tanh(), linear(64, 64), nn.Tanh(), linear(64, out_dim, out_std)]
-    return nn.Sequential(*layers, *([nn.Tanh()] if tanh_out else []))
+    if tanh_out:
+        layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
 
 class Agent(nn.Module):
     """Sec. 4's actor-critic, its normaliser, and the env's action bounds (None: they are [-1, 1])."""
+
     def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None):
         super().__init__()
-        self.obs_dim, self.act_dim, self.low, self.high = obs_dim, act_dim, low, high
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.low = low
+        self.high = high
         self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
         self.critic = make_mlp(obs_dim, 1, 1.0, tanh_out=False)
         self.actor_mean = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True)
+
     def mean_action(self, raw_obs):
         return self.actor_mean(self.obs_norm(raw_obs))
+
     @torch.no_grad()
     def act(self, raw_obs):
         """The env's action for raw observations: the mean action, clipped, rescaled (Sec. 7's tester)."""
         mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).numpy()
         return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)
+
 
 def numpy_policy(actor, obs_norm):
     """Speed code: a numpy copy of obs_norm + a Linear-Tanh stack for the rollout, where both are fixed."""
@@ -217,28 +268,40 @@ def numpy_policy(actor, obs_norm):
     if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
         raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
     layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in actor[::2]]
-    mean, scale = obs_norm.mean.numpy().copy(), (1.0 / torch.sqrt(obs_norm.var + 1e-8)).numpy()
+    mean = obs_norm.mean.numpy().copy()
+    scale = (1.0 / torch.sqrt(obs_norm.var + 1e-8)).numpy()
 
     def mean_action(raw_obs):
-        x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs
+        if obs_norm.enabled:
+            x = np.clip((raw_obs - mean) * scale, -10.0, 10.0)
+        else:
+            x = raw_obs
         for w, b in layers:
             x = np.tanh(x @ w + b)
         return x
+
     return mean_action
+
+
 class MSDataset:
     """Dataset_MS (Alg. 1): (raw state, action) pairs of whole episodes whose return reached the
     threshold, FIFO, at most `max_pairs`; and each env's episode in progress (detail 5)."""
+
     def __init__(self, max_pairs, num_envs):
-        self.max_pairs, self.num_pairs = max_pairs, 0
+        self.max_pairs = max_pairs
+        self.num_pairs = 0
         self.episodes = deque()  # (return, states, actions), oldest first
         self.current = [([], []) for _ in range(num_envs)]
+
     def __len__(self):
         return self.num_pairs
+
     def record(self, states, actions):
         """One step of every env: the states acted on and the actions taken (not modified later)."""
         for (ep_states, ep_actions), state, action in zip(self.current, states, actions):
             ep_states.append(state)
             ep_actions.append(action)
+
     def end_episode(self, env_index, episode_return, threshold):
         """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
         states, actions = self.current[env_index]
@@ -249,35 +312,52 @@ class MSDataset:
         self.num_pairs += len(states)
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
+
     def drop_below(self, threshold):
         self.episodes = deque(e for e in self.episodes if e[0] >= threshold)
         self.num_pairs = sum(len(e[1]) for e in self.episodes)
+
     def tensors(self):
         """(states, actions) of every stored pair."""
-        return tuple(torch.from_numpy(np.concatenate([e[k] for e in self.episodes])) for k in (1, 2))
+        states = np.concatenate([states for _, states, _ in self.episodes])
+        actions = np.concatenate([actions for _, _, actions in self.episodes])
+        return torch.from_numpy(states), torch.from_numpy(actions)
+
 
 # ----------------------------------------------------------------------------- envs, checks and files
 def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
-    return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
+    first_obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
+    return envs, first_obs
+
 
 def step_envs(envs, env_actions):
-    """Step every env; an ended episode resets in the same step, its last obs in `final_obs` {env: obs}."""
-    steps, final_obs = [], {}
+    """Step every env; an ended episode resets in the same step, its last obs in `final_obs` {env: obs}.
+    Returns (obs, rewards, terminations, truncations, final_obs)."""
+    obs, rewards, terminations, truncations, final_obs = [], [], [], [], {}
     for i, (env, action) in enumerate(zip(envs, env_actions)):
         o, r, term, trunc, _ = env.step(action)
         if term or trunc:
-            final_obs[i], o = o, env.reset()[0]
-        steps.append((o, r, term, trunc))
-    return (*map(np.array, zip(*steps)), final_obs)  # obs, rewards, terminations, truncations
+            final_obs[i] = o
+            o = env.reset()[0]
+        obs.append(o)
+        rewards.append(r)
+        terminations.append(term)
+        truncations.append(trunc)
+    return np.array(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
+
 
 class RewardScaler:
     """CleanRL's reward scaling: by the running std of the discounted return, clipped (detail 10)."""
+
     def __init__(self, num_envs, gamma):
-        self.gamma, self.ret = gamma, np.zeros(num_envs)
+        self.gamma = gamma
+        self.ret = np.zeros(num_envs)
         self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+
     def __call__(self, rewards, dones):
-        ret, n = self.ret * self.gamma + rewards, len(rewards)
+        ret = self.ret * self.gamma + rewards
+        n = len(rewards)
         ret_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
         ret_var = float(((ret - ret_mean) ** 2).sum()) / n
         self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, ret_mean, ret_var, n)
@@ -285,46 +365,84 @@ class RewardScaler:
         self.ret = ret
         return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
 
+
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
-    return policy_action if low is None else low + (policy_action + 1.0) * 0.5 * (high - low)
+    if low is None:
+        return policy_action
+    return low + (policy_action + 1.0) * 0.5 * (high - low)
+
+
 def std_params(args):
+    """Table 1's (std_init, decay_rate, decay_freq, std_min) of the preset, with any flag given instead."""
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
-    return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
+    preset = STD_PRESETS[args.std_preset]
+    return tuple(p if g is None else g for g, p in zip(given, preset))
+
+
+def log_mujoco_warning(message):
+    """MuJoCo's warnings as Python warnings, instead of a MUJOCO_LOG.TXT in the working folder."""
+    warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=2)
+
 
 def spaces_of(env_id):
     """(obs_dim, act_dim, low, high) of a Box-action env, or a UsageError."""
     try:
         env = gym.make(env_id)
     except Exception as e:  # gymnasium raises several types for ids and missing extras
-        raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4")
+        raise UsageError(
+            f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4"
+        ) from None
     warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)  # gymnasium's v4 warning: once
     act, obs = env.action_space, env.observation_space
     env.close()
     if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
-        raise UsageError(f"{env_id} has action space {act} and observation space {obs}; "
-                         "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)")
-    low, high = act.low.astype(np.float64), act.high.astype(np.float64)
-    own_range = np.all(low == -1.0) and np.all(high == 1.0)  # the policy's [-1, 1]: no rescaling
-    return obs.shape[0], act.shape[0], *((None, None) if own_range else (low, high))
+        raise UsageError(
+            f"{env_id} has action space {act} and observation space {obs}; "
+            "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)"
+        )
+    low = act.low.astype(np.float64)
+    high = act.high.astype(np.float64)
+    if np.all(low == -1.0) and np.all(high == 1.0):  # the policy's own [-1, 1]: no rescaling
+        return obs.shape[0], act.shape[0], None, None
+    return obs.shape[0], act.shape[0], low, high
 
-# Every float flag must be finite; these flags must also lie in their interval
-POSITIVE = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size",
-            "torch_threads", "video_episodes", "learning_rate", "clip_coef", "max_grad_norm", "target_kl"]
-INTERVALS = {"gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
-             **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
-             **dict.fromkeys(POSITIVE, "(0, inf)")}
+
+# Each float flag must be finite; these flags must also lie in their interval (low, high, closed_low,
+# closed_high): a closed end is allowed, an open one is not
+POSITIVE = (0.0, math.inf, False, False)
+NON_NEGATIVE = (0.0, math.inf, True, False)
+INTERVALS = {
+    "gamma": (0.0, 1.0, False, True),
+    "gae_lambda": (0.0, 1.0, True, True),
+    "ms_p": (0.0, 1.0, True, True),
+    "ms_threshold_factor": (0.0, 1.0, True, False),
+    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], NON_NEGATIVE),
+    **dict.fromkeys(
+        ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size"],
+        POSITIVE,
+    ),
+    **dict.fromkeys(
+        ["torch_threads", "video_episodes", "learning_rate", "clip_coef", "max_grad_norm", "target_kl"],
+        POSITIVE,
+    ),
+}
+
 
 def check_args(args):
     for f in fields(args):
-        value, interval, flag = getattr(args, f.name), INTERVALS.get(f.name), "--" + f.name.replace("_", "-")
+        value = getattr(args, f.name)
+        flag = "--" + f.name.replace("_", "-")
         if isinstance(value, float) and not math.isfinite(value):
             raise UsageError(f"{flag} must be a finite number, got {value}")
-        if interval and value is not None:
-            low, high = (float(x) for x in interval[1:-1].split(","))
-            if not ((low <= value if interval[0] == "[" else low < value) and
-                    (value <= high if interval[-1] == "]" else value < high)):
-                raise UsageError(f"{flag} must lie in {interval}, got {value}")
+        if f.name not in INTERVALS or value is None:
+            continue
+        low, high, closed_low, closed_high = INTERVALS[f.name]
+        above_low = low <= value if closed_low else low < value
+        below_high = value <= high if closed_high else value < high
+        if not (above_low and below_high):
+            interval = f"{'[' if closed_low else '('}{low:g}, {high:g}{']' if closed_high else ')'}"
+            raise UsageError(f"{flag} must lie in {interval}, got {value}")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
     if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
         raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
@@ -337,149 +455,235 @@ def check_args(args):
     if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
 
+
+def ppo_best_return(args):
+    """Eq. 5.1's PPO best and where it came from: --ppo-best-return (a number, or a PPO run's folder or
+    summary.json, its best_return), else the built-in table, else NaN."""
+    given = args.ppo_best_return
+    if given is None:
+        return REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
+    path = os.path.join(given, "summary.json") if os.path.isdir(given) else given
+    try:
+        if os.path.exists(path):
+            return float(json.loads(Path(path).read_text())["best_return"]), path
+        return float(given), "--ppo-best-return"
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UsageError(
+            f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
+            f"with a best_return ({type(e).__name__})"
+        ) from None
+
+
 def fixed_threshold(args):
-    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode. --ppo-best-return
-    is a number or a PPO run's folder or summary.json (its best_return)."""
-    factor, given = args.ms_threshold_factor, args.ppo_best_return
+    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode."""
+    factor = args.ms_threshold_factor
     if args.ms_threshold is not None:
         return args.ms_threshold, f"{args.ms_threshold:g} (--ms-threshold)"
     if args.ms_threshold_mode == "dynamic":
         return None, f"dynamic, Eq. 5.1 with factor {factor:g} on this run's best episode so far"
-    best, source = REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
-    path = os.path.join(given, "summary.json") if given and os.path.isdir(given) else given
-    try:
-        if given is not None and os.path.exists(path):
-            best, source = float(json.loads(Path(path).read_text())["best_return"]), path
-        elif given is not None:
-            best, source = float(given), "--ppo-best-return"
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise UsageError(f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
-                         f"with a best_return ({type(e).__name__})")
+    best, source = ppo_best_return(args)
     if not math.isfinite(best):
-        raise UsageError(f"no finite PPO best return for {args.env_id} from {source}: add --ppo-best-return "
-                         "R or a PPO run's folder, --ms-threshold T, --ms-threshold-mode dynamic or --no-ms")
+        raise UsageError(
+            f"no finite PPO best return for {args.env_id} from {source}: add --ppo-best-return R or a PPO "
+            "run's folder, --ms-threshold T, --ms-threshold-mode dynamic or --no-ms"
+        )
     threshold = threshold_ms(best, factor)
     return threshold, f"{threshold:.1f}, Eq. 5.1 with factor {factor:g} on PPO's best {best:g} ({source})"
 
+
 def code_version():
     """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
-    git = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
-    git = shutil.which("git") and subprocess.run(git, capture_output=True, text=True)  # None without git
-    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(),
-            "git_commit": git and git.stdout.strip() or None}
+    commit = None
+    if shutil.which("git"):
+        here = os.path.dirname(os.path.abspath(__file__))
+        git = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True)
+        commit = git.stdout.strip() or None
+    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
+
 
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
     write(f"{path}.tmp")
     os.replace(f"{path}.tmp", path)
 
+
 def save_json(obj, path):
-    atomic_save(lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2)), path)
+    text = json.dumps(obj, indent=2)
+    atomic_save(lambda tmp: Path(tmp).write_text(text), path)
+
 
 def save_agent(path, agent, ms, args):
-    bounds = {k: None if b is None else b.tolist() for k, b in (("low", agent.low), ("high", agent.high))}
-    ckpt = {"agent": agent.state_dict(), "args": asdict(args), "obs_dim": agent.obs_dim,
-            "act_dim": agent.act_dim, **bounds, **({"ms": ms.state_dict()} if ms is not None else {}),
-            **code_version()}
+    ckpt = {
+        "agent": agent.state_dict(),
+        "args": asdict(args),
+        "obs_dim": agent.obs_dim,
+        "act_dim": agent.act_dim,
+        "low": None if agent.low is None else agent.low.tolist(),
+        "high": None if agent.high is None else agent.high.tolist(),
+    }
+    if ms is not None:
+        ckpt["ms"] = ms.state_dict()
+    ckpt.update(code_version())
     atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
+
 
 def load_agent(path):
     """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        bounds = [None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high")]
-        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)
+        low, high = (None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high"))
+        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high)
         agent.load_state_dict(ckpt["agent"])
     except Exception as e:  # torch's own message runs to hundreds of characters: its type says enough
-        raise UsageError(f"cannot load {path!r}: not an agent.pt of ppo_ms.py ({type(e).__name__})")
+        raise UsageError(f"cannot load {path!r}: not an agent.pt of ppo_ms.py ({type(e).__name__})") from None
     return agent.eval(), ckpt
+
 
 # ----------------------------------------------------------------------------- noisy testing (Sec. 7)
 def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episodes=0):
     """Sec. 7: the agent (MS dropped) acts on noisy states; episode k starts from reset(seed + k) and
     is filmed to video_dir when k < video_episodes (detail 12). Returns (returns, lengths)."""
     rng = np.random.default_rng(seed)
-    camera = {"camera_name": "track"} if env_id.split("-")[0] in TRACKING_CAMERA else {}
-    env = gym.make(env_id, **({"render_mode": "rgb_array", **camera} if video_dir else {}))
+    make_kwargs = {}
+    if video_dir:
+        make_kwargs["render_mode"] = "rgb_array"
+        if env_id.split("-")[0] in TRACKING_CAMERA:
+            make_kwargs["camera_name"] = "track"
+    env = gym.make(env_id, **make_kwargs)
     returns, lengths = [], []
     for k in range(episodes):
-        (obs, _), frames, done = env.reset(seed=seed + k), [], False
-        returns, lengths = returns + [0.0], lengths + [0]
+        obs, _ = env.reset(seed=seed + k)
+        frames = []
+        episode_return = 0.0
+        episode_length = 0
+        done = False
         while not done:
             if video_dir and k < video_episodes:  # the frame of the state acted on
                 frames.append(env.render())
             action = agent.act(perturb_state(obs[None], rng, noise))[0]
             obs, reward, term, trunc, _ = env.step(action)
-            returns[-1], lengths[-1], done = returns[-1] + float(reward), lengths[-1] + 1, term or trunc
+            episode_return += float(reward)
+            episode_length += 1
+            done = term or trunc
+        returns.append(episode_return)
+        lengths.append(episode_length)
         if frames:  # named by the episode's row in eval.csv
             import imageio.v2 as imageio
+
             os.makedirs(video_dir, exist_ok=True)
             path = os.path.join(video_dir, f"episode-{k}.mp4")
             imageio.mimwrite(path, frames, fps=env.metadata["render_fps"], macro_block_size=1)
-            print(f"  {path}: return {returns[-1]:.2f}, {len(frames)} steps")
+            print(f"  {path}: return {episode_return:.2f}, {len(frames)} steps")
     env.close()
     return returns, lengths
+
 
 def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
     """Table 3: the test's statistics into eval.json, every episode into eval.csv (eval_clean.* without
     noise); `trained_by`, the sha256 of the ppo_ms.py that trained the agent, beside this one's."""
-    start, video_dir = time.time(), os.path.join(run_dir, "videos") if args.capture_video else None
+    start = time.time()
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
     try:
-        returns, lengths = evaluate(agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed,
-                                    video_dir, args.video_episodes)
+        returns, lengths = evaluate(
+            agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed, video_dir, args.video_episodes
+        )
     except Exception as e:  # no GL backend or no video writer: MuJoCo and imageio raise several types
         if not video_dir:
             raise
         sys.unraisablehook = lambda failure: None  # the failed renderer's __del__ raises again at exit
-        raise UsageError(f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
-                         f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})")
+        raise UsageError(
+            f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
+            f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})"
+        ) from None
     r = np.array(returns)
-    stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise, "mean": r.mean(), "std": r.std(),
-             "median": np.median(r), "max": r.max(), "min": r.min(), "eval_seed": args.eval_seed,
-             "wall_s": round(time.time() - start, 2), **code_version(), "trained_code_sha256": trained_by}
-    name = os.path.join(run_dir, "eval_clean" if args.eval_noise == "none" else "eval")
+    stats = {
+        "env_id": env_id,
+        "episodes": len(r),
+        "noise": args.eval_noise,
+        "mean": r.mean(),
+        "std": r.std(),
+        "median": np.median(r),
+        "max": r.max(),
+        "min": r.min(),
+        "eval_seed": args.eval_seed,
+        "wall_s": round(time.time() - start, 2),
+        **code_version(),
+        "trained_code_sha256": trained_by,
+    }
+    test = "clean" if args.eval_noise == "none" else "noisy"
+    name = os.path.join(run_dir, "eval_clean" if test == "clean" else "eval")
     with open(name + ".csv", "w", newline="") as f:
-        rows = zip(range(len(r)), map(repr, returns), lengths)
-        csv.writer(f).writerows([("episode", "return", "length"), *rows])
+        writer = csv.writer(f)
+        writer.writerow(("episode", "return", "length"))
+        writer.writerows(zip(range(len(r)), map(repr, returns), lengths))
     save_json(stats, name + ".json")
-    print(f"{'clean' if args.eval_noise == 'none' else 'noisy'} test of {env_id}: {len(r)} episodes, noise "
-          f"{args.eval_noise}, {stats['wall_s']} s, {name}.json\n"
-          + "\n".join(f"  {key:<7}{stats[key]:>12.2f}" for key in ("mean", "std", "median", "max", "min")))
+    wall_s = stats["wall_s"]
+    print(f"{test} test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {wall_s} s, {name}.json")
+    for key in ("mean", "std", "median", "max", "min"):
+        print(f"  {key:<7}{stats[key]:>12.2f}")
     return stats
+
+
+def trained_code_sha256(ckpt, run_dir):
+    """The sha256 of the ppo_ms.py that trained a checkpoint: stamped in it, or in an old run's summary."""
+    summary = Path(run_dir, "summary.json")
+    if ckpt.get("code_sha256") or not summary.is_file():
+        return ckpt.get("code_sha256")
+    return json.loads(summary.read_text()).get("code_sha256")
+
 
 def evaluate_checkpoint(args):
     """--eval-only: test a saved agent (a run folder: its agent.pt), on its env unless --env-id is given."""
-    path = os.path.join(args.checkpoint, "agent.pt") if os.path.isdir(args.checkpoint) else args.checkpoint
+    path = args.checkpoint
+    if os.path.isdir(path):
+        path = os.path.join(path, "agent.pt")
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint {path!r} does not exist")
     agent, ckpt = load_agent(path)
     env_id = args.env_id or ckpt["args"]["env_id"]
     obs_dim, act_dim, agent.low, agent.high = spaces_of(env_id)
     if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
-        raise UsageError(f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
-                         f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on")
-    beside_checkpoint, summary = os.path.dirname(path), Path(os.path.dirname(path), "summary.json")
-    trained_by = ckpt.get("code_sha256") or (json.loads(summary.read_text()).get("code_sha256")
-                                             if summary.is_file() else None)  # older agents: summary.json
-    run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name else beside_checkpoint
-    os.makedirs(run_dir or ".", exist_ok=True)
+        raise UsageError(
+            f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
+            f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on"
+        )
+    trained_by = trained_code_sha256(ckpt, os.path.dirname(path))
+    if args.run_name:
+        run_dir = os.path.join(args.output_dir, args.run_name)
+    else:
+        run_dir = os.path.dirname(path) or "."
+    os.makedirs(run_dir, exist_ok=True)
     torch.set_num_threads(args.torch_threads)
-    return run_evaluation(agent, args, env_id, run_dir or ".", trained_by)
+    return run_evaluation(agent, args, env_id, run_dir, trained_by)
+
 
 # ----------------------------------------------------------------------------- training: Alg. 1's two phases
 @dataclass
 class RunState:
-    """What carries over from one rollout to the next."""
+    """What carries over from one iteration to the next, besides the nets and the optimizer."""
+
     next_obs: np.ndarray  # each env's state
     ep_return: np.ndarray  # each env's episode in progress
     ep_length: np.ndarray
-    threshold: Optional[float]  # threshold_MS (None: dynamic mode before the first episode ends)
+    threshold: float | None  # threshold_MS (None: dynamic mode before the first episode ends)
     global_step: int = 0
     returns: list = field(default_factory=list)  # of every episode that ended, in order
+    ms_trained: bool = False  # MS has had at least one update (detail 7)
+    ms_active_from: int | None = None  # the env step MS first drew actions at
+    best_avg_return: float = -math.inf  # the best 10-episode training return (--save-best)
+    # Table 4's counts from the iteration MS became active on: actions drawn, and of them by MS;
+    # clipped samples (over all epochs and minibatches), and of them MS-drawn
+    actions_since_active: int = 0
+    ms_drawn: int = 0
+    clipped: int = 0
+    clipped_ms: int = 0
+    seconds: dict = field(default_factory=lambda: {"rollout": 0.0, "update": 0.0})
+
 
 @dataclass
 class Rollout:
     """One rollout, Alg. 1's replay buffer, as [T, N] arrays."""
+
     obs: np.ndarray  # the raw states acted on
     actions: np.ndarray  # the sampled actions, before clipping
     rewards: np.ndarray  # scaled rewards
@@ -487,17 +691,45 @@ class Rollout:
     dones: np.ndarray  # terminated or truncated
     use_agent: np.ndarray  # Eq. 4.2's draw: True where the agent acted, False where MS did
     truncated_final: dict = field(default_factory=dict)  # {(t, i): final obs} where a time limit cut
-    last_obs: Optional[np.ndarray] = None  # the state after the last step
+    last_obs: np.ndarray | None = None  # the state after the last step
+
+
+def end_episodes(run, ended, ms_dataset, args, writer):
+    """Alg. 1 at the end of the episodes of envs `ended`: log each return, keep the episode in Dataset_MS
+    if it reached threshold_MS, and start the env's next episode from zero."""
+    dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
+    for i in ended:
+        run.returns.append(run.ep_return[i])
+        if writer:
+            writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
+            writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
+        if ms_dataset is not None:
+            if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
+                run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
+                ms_dataset.drop_below(run.threshold)
+            # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
+            ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
+        run.ep_return[i] = 0.0
+        run.ep_length[i] = 0
+
 
 def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
     """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (ms None: inactive)."""
     T, N = args.num_steps, len(envs)
-    dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
     noise = torch.randn((T, N, agent.act_dim)).numpy()
-    use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms else np.ones((T, N), bool)
-    r = Rollout(np.zeros((T, N, agent.obs_dim), np.float32), np.zeros((T, N, agent.act_dim), np.float32),
-                np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool), use_agent)
+    if ms:
+        use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy()
+    else:
+        use_agent = np.ones((T, N), bool)
+    r = Rollout(
+        obs=np.zeros((T, N, agent.obs_dim), np.float32),
+        actions=np.zeros((T, N, agent.act_dim), np.float32),
+        rewards=np.zeros((T, N)),
+        terminations=np.zeros((T, N), bool),
+        dones=np.zeros((T, N), bool),
+        use_agent=use_agent,
+    )
     agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
     ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
     for step in range(T):
@@ -506,7 +738,8 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         if ms and not use_agent[step].all():  # MS's mean only where MS draws
             mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
-        r.actions[step] = action = mean + std * noise[step]
+        action = mean + std * noise[step]
+        r.actions[step] = action
         policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
         if ms_dataset is not None:  # each env's episode in progress, clipped actions (detail 5)
             ms_dataset.record(run.next_obs, policy_action)
@@ -514,57 +747,66 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         run.next_obs, reward, term, trunc, final_obs = step_envs(envs, env_action)
         done = term | trunc
         r.rewards[step] = reward_scaler(reward, done) if reward_scaler else reward
-        r.terminations[step], r.dones[step] = term, done
+        r.terminations[step] = term
+        r.dones[step] = done
         run.ep_return += reward
         run.ep_length += 1
-        for i in np.flatnonzero(done) if final_obs else ():
-            if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
-                r.truncated_final[(step, i)] = final_obs[i]
-            run.returns.append(run.ep_return[i])
-            if writer:
-                writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
-                writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
-            if ms_dataset is not None:
-                if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
-                    run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
-                    ms_dataset.drop_below(run.threshold)
-                # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
-                ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
-            run.ep_return[i], run.ep_length[i] = 0.0, 0
+        if final_obs:  # episodes ended in this step
+            for i in final_obs:
+                if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
+                    r.truncated_final[(step, i)] = final_obs[i]
+            end_episodes(run, list(final_obs), ms_dataset, args, writer)
         run.global_step += N
     r.last_obs = run.next_obs
     return r
+
 
 @torch.no_grad()
 def prepare_batch(agent, ms, rollout, std, args):
     """The rollout as flat tensors with values, GAE and the behaviour policy, in one batched pass."""
     T, N = rollout.rewards.shape
-    tensor = lambda x, *shape: torch.as_tensor(x.reshape(*shape), dtype=torch.float32)
-    value_of = lambda raw: agent.critic(agent.obs_norm(tensor(raw, -1, agent.obs_dim))).double().numpy()[:, 0]
-    b = {"obs": tensor(rollout.obs, T * N, -1), "actions": tensor(rollout.actions, T * N, -1),
-         "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N))}
+
+    def flat_tensor(x, *shape):
+        return torch.as_tensor(x.reshape(*shape), dtype=torch.float32)
+
+    def value_of(raw_obs):
+        nobs = agent.obs_norm(flat_tensor(raw_obs, -1, agent.obs_dim))
+        return agent.critic(nobs).double().numpy()[:, 0]
+
+    b = {
+        "obs": flat_tensor(rollout.obs, T * N, -1),
+        "actions": flat_tensor(rollout.actions, T * N, -1),
+        "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N)),
+    }
     b["nobs"] = agent.obs_norm(b["obs"])  # the normaliser stays frozen through the update
     agent_mean = agent.actor_mean(b["nobs"])
     values = value_of(rollout.obs).reshape(T, N)
     # V of the state each step reached: the next step's, V(final obs) on truncation, 0 on termination
     next_values = np.concatenate([values[1:], value_of(rollout.last_obs)[None]])
-    truncated = rollout.truncated_final
-    for (t, i), v in zip(truncated, value_of(np.stack(list(truncated.values()))) if truncated else ()):
-        next_values[t, i] = v
+    if rollout.truncated_final:
+        final_values = value_of(np.stack(list(rollout.truncated_final.values())))
+        for (t, i), v in zip(rollout.truncated_final, final_values):
+            next_values[t, i] = v
     next_values[rollout.terminations] = 0.0
     # GAE (Schulman et al.), as in PPO
-    advantages, returns = compute_gae(rollout.rewards, values, next_values, rollout.dones, args.gamma,
-                                      args.gae_lambda)
-    b.update(advantages=tensor(advantages, -1), returns=tensor(returns, -1), values=tensor(values, -1))
+    advantages, returns = compute_gae(
+        rollout.rewards, values, next_values, rollout.dones, args.gamma, args.gae_lambda
+    )
+    b["advantages"] = flat_tensor(advantages, -1)
+    b["returns"] = flat_tensor(returns, -1)
+    b["values"] = flat_tensor(values, -1)
     # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
     if ms is None:
-        b["behavior_lp"], b["behavior_mean"] = gaussian_logprob(b["actions"], agent_mean, std), agent_mean
+        b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std)
+        b["behavior_mean"] = agent_mean
     else:
         ms_mean = ms(b["nobs"])
-        b["behavior_lp"] = behavior_logprob(b["actions"], agent_mean, ms_mean, std, args.ms_p,
-                                            ~b["ms_drawn"], args.behavior_logprob)
+        b["behavior_lp"] = behavior_logprob(
+            b["actions"], agent_mean, ms_mean, std, args.ms_p, ~b["ms_drawn"], args.behavior_logprob
+        )
         b["behavior_mean"] = torch.where(b["ms_drawn"][:, None], ms_mean, agent_mean)
     return b
+
 
 def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
     """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics."""
@@ -573,15 +815,17 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
     # Eq. 3.4's entropy S: a constant with a fixed std (no gradient), kept in the loss and logged (detail 1)
     entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
     clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs
-    train_ms, ms_loss = ms is not None and len(ms_dataset) > 0, None
+    train_ms = ms is not None and len(ms_dataset) > 0
+    ms_loss = None
+    nets = (agent, ms) if train_ms else (agent,)
     if train_ms:
         ms_states, ms_actions = ms_dataset.tensors()
         ms_nstates = agent.obs_norm(ms_states)
-    for epoch in range(args.update_epochs):
+    for epoch in range(args.update_epochs):  # noqa: B007 (read after the loop: the epochs run)
         perm = torch.randperm(batch_size)
         epoch_log_ratio = torch.empty(batch_size)
         for start in range(0, batch_size, minibatch_size):
-            idx = perm[start:start + minibatch_size]
+            idx = perm[start : start + minibatch_size]
             new_mean = agent.actor_mean(b["nobs"][idx])
             new_value = agent.critic(b["nobs"][idx]).view(-1)
             new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std)
@@ -589,10 +833,12 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
             if args.norm_adv:
                 mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
             # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
-            pg_loss, log_ratio = clipped_policy_loss(new_logprob, b["behavior_lp"][idx], mb_advantages,
-                                                     args.clip_coef)
-            v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,
-                                args.clip_vloss)
+            pg_loss, log_ratio = clipped_policy_loss(
+                new_logprob, b["behavior_lp"][idx], mb_advantages, args.clip_coef
+            )
+            v_loss = value_loss(
+                new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss
+            )
             # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
             loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
             if args.penalty_coef:
@@ -603,7 +849,7 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
                 loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
             optimizer.zero_grad()
             loss.backward()
-            for net in (agent, ms) if train_ms else (agent,):
+            for net in nets:
                 nn.utils.clip_grad_norm_(net.parameters(), args.max_grad_norm)
             optimizer.step()
             epoch_log_ratio[idx] = log_ratio.detach()
@@ -613,22 +859,47 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
             break
     with torch.no_grad():  # Eq. 4.5: penalty, the behaviour actions against the updated actor's means
         l_e, mean_gap = penalty(agent.actor_mean(b["nobs"]), b["actions"], b["behavior_mean"])
-    n_ms, (n_clipped_agent, n_clipped_ms) = int(b["ms_drawn"].sum()), clipped.tolist()
-    return {"policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": entropy,
-            "approx_kl": kl.item(), "ms_loss": "" if ms_loss is None else ms_loss.item(),
-            "ms_trained": train_ms, "penalty": l_e.item(), "penalty_mean_gap": mean_gap.item(),
-            "ms_drawn": n_ms, "ms_sample_fraction": n_ms / batch_size,
-            "clipped_agent": n_clipped_agent, "clipped_ms": n_clipped_ms,
-            "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
-            "agent_clip_fraction": n_clipped_agent / max(1, (epoch + 1) * (batch_size - n_ms))}
+    n_ms = int(b["ms_drawn"].sum())
+    n_clipped_agent, n_clipped_ms = clipped.tolist()
+    agent_samples = (epoch + 1) * (batch_size - n_ms)  # agent-drawn samples over the epochs run
+    return {
+        "policy_loss": pg_loss.item(),
+        "value_loss": v_loss.item(),
+        "entropy": entropy,
+        "approx_kl": kl.item(),
+        "ms_loss": "" if ms_loss is None else ms_loss.item(),
+        "ms_trained": train_ms,
+        "penalty": l_e.item(),
+        "penalty_mean_gap": mean_gap.item(),
+        "ms_drawn": n_ms,
+        "ms_sample_fraction": n_ms / batch_size,
+        "clipped_agent": n_clipped_agent,
+        "clipped_ms": n_clipped_ms,
+        "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
+        "agent_clip_fraction": n_clipped_agent / max(1, agent_samples),
+    }
+
 
 # progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
-TAGS = {"std": "charts/std", "sps": "charts/SPS", "learning_rate": "charts/learning_rate",
-        "policy_loss": "losses/policy_loss", "value_loss": "losses/value_loss", "entropy": "losses/entropy",
-        "approx_kl": "losses/approx_kl", "agent_clip_fraction": "losses/agent_clip_fraction",
-        "penalty": "losses/penalty", "penalty_mean_gap": "losses/penalty_mean_gap", "ms_active": "ms/active",
-        "ms_threshold": "ms/threshold", "ms_dataset_pairs": "ms/dataset_pairs", "ms_loss": "ms/loss",
-        "ms_sample_fraction": "ms/sample_fraction", "ms_clip_share": "ms/clip_share"}
+TAGS = {
+    "std": "charts/std",
+    "sps": "charts/SPS",
+    "learning_rate": "charts/learning_rate",
+    "policy_loss": "losses/policy_loss",
+    "value_loss": "losses/value_loss",
+    "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl",
+    "agent_clip_fraction": "losses/agent_clip_fraction",
+    "penalty": "losses/penalty",
+    "penalty_mean_gap": "losses/penalty_mean_gap",
+    "ms_active": "ms/active",
+    "ms_threshold": "ms/threshold",
+    "ms_dataset_pairs": "ms/dataset_pairs",
+    "ms_loss": "ms/loss",
+    "ms_sample_fraction": "ms/sample_fraction",
+    "ms_clip_share": "ms/clip_share",
+}
+
 
 def open_run(args):
     """The run folder, its TensorBoard writer and its progress.csv."""
@@ -638,8 +909,11 @@ def open_run(args):
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
-        raise UsageError(f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir")
+        raise UsageError(
+            f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir"
+        ) from None
     from torch.utils.tensorboard import SummaryWriter
+
     writer = SummaryWriter(run_dir)
     hyperparameters = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + hyperparameters)
@@ -648,6 +922,7 @@ def open_run(args):
     progress_csv.writeheader()
     return run_name, run_dir, writer, progress_file, progress_csv
 
+
 def log_iteration(writer, progress_file, progress_csv, row):
     progress_csv.writerow(row)
     progress_file.flush()
@@ -655,11 +930,15 @@ def log_iteration(writer, progress_file, progress_csv, row):
         if row[key] not in ("", None):
             writer.add_scalar(tag, row[key], row["global_step"])
 
+
 def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
     batch_size = args.num_steps * args.num_envs
     num_iterations = args.total_timesteps // batch_size
-    threshold, threshold_source = fixed_threshold(args) if args.ms else (None, "none, MS is off (--no-ms)")
+    if args.ms:
+        threshold, threshold_source = fixed_threshold(args)
+    else:
+        threshold, threshold_source = None, "none, MS is off (--no-ms)"
     run_name, run_dir, writer, progress_file, progress_csv = open_run(args)
     print(describe_start(args, num_iterations, batch_size, threshold_source))
     # Seeding: the agent draws from the global generators, everything MS adds from ms_rng (detail 6)
@@ -669,61 +948,84 @@ def train(args):
     torch.set_num_threads(args.torch_threads)
     ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
     envs, first_obs = make_envs(args.env_id, args.num_envs, args.seed)
-    agent, ms = Agent(obs_dim, act_dim, args.norm_obs, low, high), None
-    if args.ms:  # MS: the actor's architecture (Sec. 4), its weights from ms_rng; nn.Linear's own
-        with torch.random.fork_rng(devices=[]):  # default init draws from the main generator: restore it
+    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high)
+    ms = None
+    if args.ms:  # MS: the actor's architecture (Sec. 4), its weights drawn from ms_rng
+        # nn.Linear's constructor draws a default init from the main generator before make_mlp replaces
+        # it; fork_rng puts the main generator back, so PPO and PPO_MS of one seed draw the same numbers
+        with torch.random.fork_rng(devices=[]):
             ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
     # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
-    params = list(agent.parameters()) + (list(ms.parameters()) if ms else [])
+    params = list(agent.parameters())
+    if ms:
+        params += list(ms.parameters())
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
     ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
     std = std_schedule(0, *std_params(args))
-    ms_trained, ms_active_from, best_avg_return, interrupted = False, None, -math.inf, False
-    table4 = np.zeros(4)  # after activation: MS-drawn actions, actions, clipped samples, MS's clipped ones
-    seconds, start_time = {"rollout": 0.0, "update": 0.0}, time.time()
+    start_time = time.time()
     from tqdm import tqdm
+
     bar = tqdm(total=num_iterations * batch_size, disable=not args.progress, unit="step", dynamic_ncols=True)
+    interrupted = False
     sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM acts as Ctrl-C does
     try:
         for iteration in range(1, num_iterations + 1):
             tick = time.time()
-            lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0)
+            lr = args.learning_rate
+            if args.anneal_lr:
+                lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
             optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
             # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
             std = std_schedule(run.global_step, *std_params(args))
             # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
-            ms_active = ms_trained
-            ms_active_from = run.global_step if ms_active and ms_active_from is None else ms_active_from
+            ms_active = run.ms_trained
+            if ms_active and run.ms_active_from is None:
+                run.ms_active_from = run.global_step
+            acting_ms = ms if ms_active else None
             # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
             episodes_before = len(run.returns)
-            rollout = collect_rollout(envs, agent, ms if ms_active else None, ms_dataset, reward_scaler, run,
-                                      std, args, ms_rng, writer)
-            seconds["rollout"] += time.time() - tick
+            rollout = collect_rollout(
+                envs, agent, acting_ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer
+            )
+            run.seconds["rollout"] += time.time() - tick
             tick = time.time()
             # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
-            batch = prepare_batch(agent, ms if ms_active else None, rollout, std, args)
+            batch = prepare_batch(agent, acting_ms, rollout, std, args)
             stats = update(agent, ms, optimizer, batch, ms_dataset, std, args, ms_rng)
-            ms_trained = ms_trained or stats["ms_trained"]
+            run.ms_trained = run.ms_trained or stats["ms_trained"]
             agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
-            seconds["update"] += time.time() - tick
+            run.seconds["update"] += time.time() - tick
             if ms_active:
-                table4 += [stats["ms_drawn"], batch_size, stats["clipped_agent"] + stats["clipped_ms"],
-                           stats["clipped_ms"]]
-            returns, sps = run.returns[episodes_before:], int(run.global_step / sum(seconds.values()))
-            row = {"global_step": run.global_step, "episodic_return": np.mean(returns) if returns else "",
-                   "std": std, "sps": sps, "learning_rate": lr, "ms_active": int(ms_active),
-                   "ms_threshold": run.threshold, "ms_dataset_pairs": len(ms_dataset or ()),
-                   **{k: stats[k] for k in TAGS if k in stats}}
+                run.actions_since_active += batch_size
+                run.ms_drawn += stats["ms_drawn"]
+                run.clipped += stats["clipped_agent"] + stats["clipped_ms"]
+                run.clipped_ms += stats["clipped_ms"]
+            returns = run.returns[episodes_before:]
+            sps = int(run.global_step / sum(run.seconds.values()))
+            row = {
+                "global_step": run.global_step,
+                "episodic_return": np.mean(returns) if returns else "",
+                "std": std,
+                "sps": sps,
+                "learning_rate": lr,
+                "ms_active": int(ms_active),
+                "ms_threshold": run.threshold,
+                "ms_dataset_pairs": len(ms_dataset or ()),
+                **{k: stats[k] for k in TAGS if k in stats},
+            }
             log_iteration(writer, progress_file, progress_csv, row)
             avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
-            if args.save_best and avg_return > best_avg_return:
-                best_avg_return = avg_return
+            if args.save_best and avg_return > run.best_avg_return:
+                run.best_avg_return = avg_return
                 save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args)
             bar.update(batch_size)
-            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS "
-                                + ("on" if ms_active else "off" if ms else "none"))
+            if ms_active:
+                ms_state = "on"
+            else:
+                ms_state = "off" if ms else "none"
+            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state}")
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here, and still write the agent and the summary
         interrupted = True
     finally:  # whatever ends the loop, SIGTERM gets its old handler back
@@ -731,17 +1033,7 @@ def train(args):
     bar.close()
     for env in envs:
         env.close()
-    copied = "env_id exp_name seed total_timesteps std_preset ms_p behavior_logprob ms_threshold_mode".split()
-    summary = {**{k: getattr(args, k) for k in copied}, "ms_enabled": args.ms, "run_name": run_name,
-               "global_step": run.global_step, "ms_active_from_step": ms_active_from,
-               "ms_threshold": None if run.threshold is None else float(run.threshold),
-               "ms_dataset_pairs": len(ms_dataset or ()), "ms_sample_fraction": table4[0] / max(1, table4[1]),
-               "ms_clip_share": table4[3] / max(1, table4[2]),
-               "final_avg_return": float(np.mean(run.returns[-10:])) if run.returns else None,
-               "best_return": float(max(run.returns)) if run.returns else None, "episodes": len(run.returns),
-               "sps": int(run.global_step / max(1e-9, sum(seconds.values()))),
-               "time_rollout_s": round(seconds["rollout"], 3), "time_update_s": round(seconds["update"], 3),
-               "wall_s": round(time.time() - start_time, 2), "interrupted": interrupted, **code_version()}
+    summary = make_summary(args, run, run_name, ms_dataset, time.time() - start_time, interrupted)
     save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args)
     save_json(summary, os.path.join(run_dir, "summary.json"))
     writer.close()
@@ -753,35 +1045,114 @@ def train(args):
     print(describe_end(summary, run_dir, std, args))
     return summary
 
+
+def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted):
+    """summary.json: the run's settings, its training returns, what MS did (Table 4), its timings."""
+    copied = "env_id exp_name seed total_timesteps std_preset ms_p behavior_logprob ms_threshold_mode"
+    summary = {k: getattr(args, k) for k in copied.split()}
+    last_10 = float(np.mean(run.returns[-10:])) if run.returns else None
+    summary.update(
+        ms_enabled=args.ms,
+        run_name=run_name,
+        global_step=run.global_step,
+        ms_active_from_step=run.ms_active_from,
+        ms_threshold=None if run.threshold is None else float(run.threshold),
+        ms_dataset_pairs=len(ms_dataset or ()),
+        ms_sample_fraction=run.ms_drawn / max(1, run.actions_since_active),
+        ms_clip_share=run.clipped_ms / max(1, run.clipped),
+        final_avg_return=last_10,
+        best_return=float(max(run.returns)) if run.returns else None,
+        episodes=len(run.returns),
+        sps=int(run.global_step / max(1e-9, sum(run.seconds.values()))),
+        time_rollout_s=round(run.seconds["rollout"], 3),
+        time_update_s=round(run.seconds["update"], 3),
+        wall_s=round(wall_s, 2),
+        interrupted=interrupted,
+        **code_version(),
+    )
+    return summary
+
+
 def describe_start(args, num_iterations, batch_size, source):
     """The console's first lines: the budget as Alg. 1 spends it, the std schedule, threshold_MS's source."""
-    (init, rate, freq, floor), steps = std_params(args), num_iterations * batch_size
-    dropped = f" ({args.total_timesteps - steps:,} dropped: whole rollouts)" * (steps < args.total_timesteps)
-    return (f"{args.env_id}, {'PPO_MS' if args.ms else 'PPO'}, seed {args.seed}: {num_iterations} iterations "
-            f"x {batch_size} steps = {steps:,} env steps{dropped}\nstd (Table 1, {args.std_preset}): "
-            f"{init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\nMS threshold: {source}")
+    init, rate, freq, floor = std_params(args)
+    steps = num_iterations * batch_size
+    dropped = ""
+    if steps < args.total_timesteps:
+        dropped = f" ({args.total_timesteps - steps:,} dropped: whole rollouts)"
+    method = "PPO_MS" if args.ms else "PPO"
+    return (
+        f"{args.env_id}, {method}, seed {args.seed}: {num_iterations} iterations x {batch_size} steps "
+        f"= {steps:,} env steps{dropped}\n"
+        f"std (Table 1, {args.std_preset}): {init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\n"
+        f"MS threshold: {source}"
+    )
+
 
 def describe_end(s, run_dir, std, args):
     """The console's last lines: where the files are, the two scores and what each measures, what MS did."""
-    f1 = lambda x: "none" if x is None else f"{x:.1f}"
-    best, threshold, test = s["best_return"], s["ms_threshold"], s.get("eval") or {}
-    below = best is None or threshold is None or best < threshold  # else reached in the last iteration
-    ms = ("off (--no-ms, plain PPO)" if not args.ms else
-          f"never active: best episode {f1(best)} {'<' if below else '>='} threshold {f1(threshold)}"
-          if s["ms_active_from_step"] is None else f"active from step {s['ms_active_from_step']:,} of "
-          f"{s['global_step']:,}, drew {s['ms_sample_fraction']:.1%} of the actions since")
+
+    def one_decimal(x):
+        return "none" if x is None else f"{x:.1f}"
+
+    best, threshold = s["best_return"], s["ms_threshold"]
+    if not args.ms:
+        ms = "off (--no-ms, plain PPO)"
+    elif s["ms_active_from_step"] is None:
+        # never active: no episode reached the threshold, or the first one did in the last iteration
+        below = best is None or threshold is None or best < threshold
+        ms = f"never active: best episode {one_decimal(best)} {'<' if below else '>='} threshold "
+        ms += one_decimal(threshold)
+    else:
+        ms = f"active from step {s['ms_active_from_step']:,} of {s['global_step']:,}, "
+        ms += f"drew {s['ms_sample_fraction']:.1%} of the actions since"
     share = f"; once MS is active, {1 - args.ms_p:.0%} of the actions from MS" if args.ms else ""
-    return (f"run folder: {run_dir}{' (interrupted)' if s['interrupted'] else ''}\ntraining return, the "
-            f"behaviour policy (sampled with std {std:g}{share}):\n  last 10 episodes "
-            f"{f1(s['final_avg_return'])}, best episode {f1(best)} (of {s['episodes']})\nMS: {ms}\n"
-            + (f"{'clean' if test['noise'] == 'none' else 'noisy'} test, the agent alone (mean action): mean "
-               f"{test['mean']:.1f} of {test['episodes']} episodes ({test['noise']})" if test else "no test"))
+    lines = [
+        f"run folder: {run_dir}" + (" (interrupted)" if s["interrupted"] else ""),
+        f"training return, the behaviour policy (sampled with std {std:g}{share}):",
+        f"  last 10 episodes {one_decimal(s['final_avg_return'])}, best episode {one_decimal(best)} "
+        f"(of {s['episodes']})",
+        f"MS: {ms}",
+    ]
+    test = s.get("eval")
+    if test:
+        kind = "clean" if test["noise"] == "none" else "noisy"
+        lines.append(
+            f"{kind} test, the agent alone (mean action): mean {test['mean']:.1f} of {test['episodes']} "
+            f"episodes ({test['noise']})"
+        )
+    else:
+        lines.append("no test")
+    return "\n".join(lines)
+
+
+def parse_args(argv):
+    """tyro's parse; a flag it cannot read gives one `error:` line and exit 2, as all bad input does."""
+    # --help shows the docstring's title and examples: tyro prints a paragraph as one unwrapped line
+    title, _, *examples = __doc__.split("\n\n")
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            return tyro.cli(Args, args=argv, description="\n\n".join([title, *examples]))
+    except SystemExit as e:
+        if e.code in (0, None):
+            raise
+        # tyro's box: a title line, then the message up to a rule of ─ (or the box's end)
+        message = []
+        for line in box.getvalue().splitlines()[1:]:
+            text = line.strip("│╭╮╰╯ ")
+            if not text or set(text) <= set("─"):
+                break
+            message.append(text)
+        raise UsageError(" ".join(message) + " (see --help)") from None
+
 
 def main(argv=None):
-    args = tyro.cli(Args, args=argv, description=__doc__)
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen MuJoCo rendering on machines with no screen
+    mujoco.set_mju_user_warning(log_mujoco_warning)
     try:
+        args = parse_args(argv)
+        if args.capture_video:
+            os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen MuJoCo rendering on machines with no screen
         check_args(args)
         if args.eval_only:
             evaluate_checkpoint(args)
@@ -795,6 +1166,7 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         sys.exit(130)
+
 
 if __name__ == "__main__":
     main()

@@ -42,6 +42,7 @@ RESULTS=${RESULTS:-${OUT}_report}  # tables and figures (a study page folder: RE
 RECORDS=${RECORDS:-}                 # a folder: each finished run's small records go to RECORDS/<run>/
 RECORD_AGENT=${RECORD_AGENT:-0}      # 1: the records also keep the trained agent, agent.pt (about 100 KB)
 EVAL_BEST=${EVAL_BEST:-0}            # 1: --save-best, and the noisy test of agent_best.pt too (eval_best.*)
+EVAL_CLEAN=${EVAL_CLEAN:-0}          # 1: also the clean test of the final agent (--eval-noise none: eval_clean.*)
 # a folder of the factor sweep's tuning records: PPO_MS runs as ppo_ms_tuned, with the factor report.py
 # picks there per env (refused until every one of TUNED_FACTORS has TUNED_SEEDS runs), instead of ppo_ms
 TUNED_FROM=${TUNED_FROM:-}
@@ -58,10 +59,10 @@ esac
 echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS'" \
      "SWEEP=$SWEEP QUESTIONS=$QUESTIONS THRESHOLD_FROM=$THRESHOLD_FROM DYNAMIC_SEEDS=$DYNAMIC_SEEDS" \
      "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' RECORD_AGENT=$RECORD_AGENT" \
-     "EVAL_BEST=$EVAL_BEST SEED_LIST='$(echo $SEED_LIST)' FACTORS='$FACTORS' TUNED_FROM='$TUNED_FROM'" \
+     "EVAL_BEST=$EVAL_BEST EVAL_CLEAN=$EVAL_CLEAN SEED_LIST='$(echo $SEED_LIST)' FACTORS='$FACTORS' TUNED_FROM='$TUNED_FROM'" \
      "TUNED_SEEDS=$TUNED_SEEDS TUNED_FACTORS='$TUNED_FACTORS' PRIMARY=$PRIMARY EXTRA='$EXTRA'" >&2
-if [ "$EVAL_BEST" = 1 ] && [ "$EVAL_EPISODES" = 0 ]; then
-  echo "error: EVAL_BEST=1 needs EVAL_EPISODES > 0" >&2; exit 2
+if { [ "$EVAL_BEST" = 1 ] || [ "$EVAL_CLEAN" = 1 ]; } && [ "$EVAL_EPISODES" = 0 ]; then
+  echo "error: EVAL_BEST=1 and EVAL_CLEAN=1 need EVAL_EPISODES > 0" >&2; exit 2
 fi
 
 # The files of a finished run: training's, and the noisy test's unless EVAL_EPISODES=0
@@ -69,8 +70,10 @@ if [ "$EVAL_EPISODES" = 0 ]; then FILES=(summary.json progress.csv); else
   FILES=(summary.json progress.csv eval.json eval.csv); fi
 if [ "$RECORD_AGENT" = 1 ]; then FILES+=(agent.pt); fi
 if [ "$EVAL_BEST" = 1 ]; then FILES+=(eval_best.json eval_best.csv); fi
+if [ "$EVAL_CLEAN" = 1 ]; then FILES+=(eval_clean.json eval_clean.csv); fi
 finished() { [ -f "$OUT/$1/summary.json" ] && { [ "$EVAL_EPISODES" = 0 ] || [ -f "$OUT/$1/eval.json" ]; } &&
-  { [ "$EVAL_BEST" = 0 ] || [ -f "$OUT/$1/eval_best.json" ]; }; }
+  { [ "$EVAL_BEST" = 0 ] || [ -f "$OUT/$1/eval_best.json" ]; } &&
+  { [ "$EVAL_CLEAN" = 0 ] || [ -f "$OUT/$1/eval_clean.json" ]; }; }
 
 # one job: <env> <preset> <seed> <method name> <base method or -> [flags...]; skipped when already done.
 # With a base method, --ppo-best-return is read first (Eq. 5.1): from the base's run of the same seed, or
@@ -105,6 +108,11 @@ job() {
     best+=" && mv $OUT/$name/best/eval.json $OUT/$name/eval_best.json"
     best+=" && mv $OUT/$name/best/eval.csv $OUT/$name/eval_best.csv"
     line+=" && { test -f $OUT/$name/eval_best.json || { $best; }; }"
+  fi
+  if [ "$EVAL_CLEAN" = 1 ]; then  # the final agent on clean states, beside eval.json
+    local clean="$PY ppo_ms.py --eval-only --checkpoint $OUT/$name --eval-noise none"
+    clean+=" --eval-episodes $EVAL_EPISODES $EXTRA >> $OUT/$name.log 2>&1"
+    line+=" && { test -f $OUT/$name/eval_clean.json || { $clean; }; }"
   fi
   if [ -n "$RECORDS" ]; then
     local files; files=$(IFS=,; echo "${FILES[*]}")
