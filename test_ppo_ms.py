@@ -2,6 +2,7 @@
 checked inside the trainer's own phases, what one update() learns on a fixed batch, exact values
 against numpy, the files a run writes and their round trips, bad input, noisy testing, videos and
 interruption. `pytest` runs them and tools/test_report.py (README, "Tests and speed")."""
+
 import copy
 import csv
 import dataclasses
@@ -24,9 +25,26 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import ppo_ms
-from ppo_ms import (STD_PRESETS, Agent, Args, MSDataset, RunState, behavior_logprob, clipped_policy_loss,
-                    collect_rollout, compute_gae, gaussian_logprob, make_mlp, penalty, perturb_state,
-                    prepare_batch, ratio_stats, std_schedule, threshold_ms, update)
+from ppo_ms import (
+    STD_PRESETS,
+    Agent,
+    Args,
+    MSDataset,
+    RunState,
+    behavior_logprob,
+    clipped_policy_loss,
+    collect_rollout,
+    compute_gae,
+    gaussian_logprob,
+    make_mlp,
+    penalty,
+    perturb_state,
+    prepare_batch,
+    ratio_stats,
+    std_schedule,
+    threshold_ms,
+    update,
+)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # gymnasium: "v4 is out of date"
 # The same examples on every machine, and no stored failure replayed on one machine only; loaded before
@@ -35,8 +53,16 @@ settings.register_profile("ppo_ms", derandomize=True, database=None)
 settings.load_profile("ppo_ms")
 HERE = os.path.dirname(os.path.abspath(__file__))
 # A few iterations of 2 envs x 64 steps: seconds per run, episodes spanning rollouts
-TINY = dict(env_id="Hopper-v4", num_envs=2, num_steps=64, num_minibatches=4, update_epochs=2,
-            total_timesteps=512, progress=False, eval_episodes=0)
+TINY = dict(
+    env_id="Hopper-v4",
+    num_envs=2,
+    num_steps=64,
+    num_minibatches=4,
+    update_epochs=2,
+    total_timesteps=512,
+    progress=False,
+    eval_episodes=0,
+)
 
 
 def tiny_args(tmp_path, **kw):
@@ -70,8 +96,14 @@ def load_ckpt(run_dir, name="agent.pt"):
 
 def run_cli(*flags, timeout=300):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags], capture_output=True,
-                          text=True, timeout=timeout, env=env, cwd=HERE)
+    return subprocess.run(
+        [sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=HERE,
+    )
 
 
 # ----------------------------------------------------------------------------- 1. p = 1 is PPO
@@ -92,8 +124,14 @@ def test_p_one_is_ppo_bit_for_bit(tmp_path, mode):
 
 # ----------------------------------------------------------------------------- 2-3. the log-probs
 @settings(max_examples=50, deadline=None)
-@given(obs_dim=st.integers(1, 12), act_dim=st.integers(1, 6), batch=st.integers(1, 32),
-       std=st.floats(0.01, 1.0), p=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+@given(
+    obs_dim=st.integers(1, 12),
+    act_dim=st.integers(1, 6),
+    batch=st.integers(1, 32),
+    std=st.floats(0.01, 1.0),
+    p=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31 - 1),
+)
 @example(obs_dim=12, act_dim=6, batch=32, std=0.05, p=0.37, seed=89)  # float32: |ratio - 1| = 2.4e-4
 def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed):
     """In float64: log-probs reach -4000 at std 0.05, where float32's spacing is 2.4e-4."""
@@ -117,16 +155,27 @@ def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed
 
 
 @settings(max_examples=60, deadline=None)
-@given(act_dim=st.integers(1, 6), batch=st.integers(1, 16), std=st.floats(0.05, 1.0),
-       p=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+@given(
+    act_dim=st.integers(1, 6),
+    batch=st.integers(1, 16),
+    std=st.floats(0.05, 1.0),
+    p=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31 - 1),
+)
 def test_mixture_logprob_formula_bounds_and_selected(act_dim, batch, std, p, seed):
     rng = np.random.default_rng(seed)
     a, mu1, mu2 = (rng.uniform(-1.5, 1.5, (batch, act_dim)) for _ in range(3))
     use_agent = rng.random(batch) < 0.5
-    t = lambda x: torch.tensor(x, dtype=torch.float64)
+
+    def t(x):
+        return torch.tensor(x, dtype=torch.float64)
+
     mix = behavior_logprob(t(a), t(mu1), t(mu2), std, p, torch.tensor(use_agent), "mixture").numpy()
+
     # reference in numpy: log(p N1 + (1 - p) N2), N the isotropic Gaussian density
-    log_n = lambda mu: (-0.5 * ((a - mu) / std) ** 2 - math.log(std * math.sqrt(2 * math.pi))).sum(-1)
+    def log_n(mu):
+        return (-0.5 * ((a - mu) / std) ** 2 - math.log(std * math.sqrt(2 * math.pi))).sum(-1)
+
     l1, l2 = log_n(mu1), log_n(mu2)
     with np.errstate(divide="ignore"):
         ref = np.logaddexp(np.log(p) + l1, np.log1p(-p) + l2)
@@ -140,7 +189,9 @@ def test_mixture_logprob_formula_bounds_and_selected(act_dim, batch, std, p, see
 
 # ----------------------------------------------------------------------------- 4. std schedule
 def test_std_schedule_table1_boundaries():
-    std = lambda step, preset: std_schedule(step, *STD_PRESETS[preset])
+    def std(step, preset):
+        return std_schedule(step, *STD_PRESETS[preset])
+
     steps = (0, 249_999, 250_000, 499_999, 500_000)
     assert [std(s, "standard") for s in steps] == [0.6, 0.6, 0.55, 0.55, 0.5]
     assert std(2_250_000, "standard") == 0.15 and std(2_500_000, "standard") == 0.1
@@ -150,8 +201,10 @@ def test_std_schedule_table1_boundaries():
     assert std(10**8, "greedy") == 0.01
 
 
-@given(preset=st.sampled_from(["standard", "greedy"]),
-       steps=st.lists(st.integers(0, 10**8), min_size=2, max_size=20))
+@given(
+    preset=st.sampled_from(["standard", "greedy"]),
+    steps=st.lists(st.integers(0, 10**8), min_size=2, max_size=20),
+)
 def test_std_schedule_non_increasing_never_below_min(preset, steps):
     params = STD_PRESETS[preset]
     values = [std_schedule(s, *params) for s in sorted(steps)]
@@ -174,8 +227,10 @@ def test_threshold_sources_and_missing_table_entry(tmp_path):
     with pytest.raises(ppo_ms.UsageError, match="--ppo-best-return"):
         ppo_ms.fixed_threshold(a)
     pendulum = Args(env_id="Pendulum-v1", ppo_best_return="-200", ms_threshold_factor=0.5)
-    assert ppo_ms.fixed_threshold(pendulum) == (-300.0, "-300.0, Eq. 5.1 with factor 0.5 on PPO's best -200 "
-                                                "(--ppo-best-return)")
+    assert ppo_ms.fixed_threshold(pendulum) == (
+        -300.0,
+        "-300.0, Eq. 5.1 with factor 0.5 on PPO's best -200 (--ppo-best-return)",
+    )
     assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold=7.0, ppo_best_return="1"))[0] == 7.0
     assert ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ms_threshold_mode="dynamic"))[0] is None
     for env_id, best in ppo_ms.REFERENCE_BEST_RETURNS.items():
@@ -184,20 +239,24 @@ def test_threshold_sources_and_missing_table_entry(tmp_path):
     # the paper's rule in one step: a PPO run's folder or its summary.json gives its best_return
     (tmp_path / "ppo_run").mkdir()
     (tmp_path / "ppo_run" / "summary.json").write_text(json.dumps({"best_return": 250.0}))
-    for given in (tmp_path / "ppo_run", tmp_path / "ppo_run" / "summary.json"):
-        threshold, source = ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=str(given)))
+    for best_from in (tmp_path / "ppo_run", tmp_path / "ppo_run" / "summary.json"):
+        threshold, source = ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=str(best_from)))
         assert threshold == 200.0 and str(tmp_path / "ppo_run" / "summary.json") in source
     (tmp_path / "no_best").mkdir()
     (tmp_path / "no_best" / "summary.json").write_text(json.dumps({"best_return": None}))
-    for given in (tmp_path / "no_best", tmp_path / "nothing_here", "inf"):
+    for best_from in (tmp_path / "no_best", tmp_path / "nothing_here", "inf"):
         with pytest.raises(ppo_ms.UsageError, match="--ppo-best-return"):
-            ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=str(given)))
+            ppo_ms.fixed_threshold(Args(env_id="Pendulum-v1", ppo_best_return=str(best_from)))
 
 
 # ----------------------------------------------------------------------------- 6. Dataset_MS
 @settings(max_examples=50, deadline=None)
-@given(lengths=st.lists(st.integers(1, 30), min_size=1, max_size=30), max_pairs=st.integers(1, 100),
-       threshold=st.floats(-5, 5), seed=st.integers(0, 1000))
+@given(
+    lengths=st.lists(st.integers(1, 30), min_size=1, max_size=30),
+    max_pairs=st.integers(1, 100),
+    threshold=st.floats(-5, 5),
+    seed=st.integers(0, 1000),
+)
 def test_ms_dataset_gate_fifo_bound(lengths, max_pairs, threshold, seed):
     rng = np.random.default_rng(seed)
     data = MSDataset(max_pairs, num_envs=2)
@@ -248,10 +307,12 @@ def test_dataset_episodes_are_whole_real_trajectories(tmp_path, monkeypatch):
         def __init__(self, *a):
             super().__init__(*a)
             made.append(self)
+
     monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
     threshold = 15.0
-    ppo_ms.train(tiny_args(tmp_path, num_steps=32, total_timesteps=1024, ms_threshold=threshold,
-                           ms_dataset_size=400))
+    ppo_ms.train(
+        tiny_args(tmp_path, num_steps=32, total_timesteps=1024, ms_threshold=threshold, ms_dataset_size=400)
+    )
     data = made[0]
     assert 0 < len(data) <= 400 and len(data.episodes) >= 2
     env = gym.make("Hopper-v4").unwrapped
@@ -274,8 +335,13 @@ def test_dataset_episodes_are_whole_real_trajectories(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- 7. GAE
 @settings(max_examples=50, deadline=None)
-@given(T=st.integers(1, 20), N=st.integers(1, 3), gamma=st.floats(0.5, 1.0), lam=st.floats(0.0, 1.0),
-       seed=st.integers(0, 10**6))
+@given(
+    T=st.integers(1, 20),
+    N=st.integers(1, 3),
+    gamma=st.floats(0.5, 1.0),
+    lam=st.floats(0.0, 1.0),
+    seed=st.integers(0, 10**6),
+)
 def test_gae_against_reference_loop(T, N, gamma, lam, seed):
     rng = np.random.default_rng(seed)
     rewards, values = rng.normal(size=(T, N)), rng.normal(size=(T, N))
@@ -334,10 +400,27 @@ def test_same_seed_same_run(tmp_path):
 # ----------------------------------------------------------------------------- 10. end to end
 @pytest.mark.parametrize("env_id", ["Hopper-v4", "BipedalWalker-v3"])
 def test_end_to_end_files(tmp_path, env_id):
-    r = run_cli("--env-id", env_id, "--total-timesteps", "1600", "--num-steps", "256",
-                "--num-minibatches", "4", "--update-epochs", "2", "--ms-threshold", "-1e9",
-                "--output-dir", str(tmp_path), "--run-name", "e2e",
-                "--eval-episodes", "2", "--no-progress")
+    r = run_cli(
+        "--env-id",
+        env_id,
+        "--total-timesteps",
+        "1600",
+        "--num-steps",
+        "256",
+        "--num-minibatches",
+        "4",
+        "--update-epochs",
+        "2",
+        "--ms-threshold",
+        "-1e9",
+        "--output-dir",
+        str(tmp_path),
+        "--run-name",
+        "e2e",
+        "--eval-episodes",
+        "2",
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stderr
     run_dir = tmp_path / "e2e"
     for name in ("progress.csv", "summary.json", "agent.pt", "eval.json", "eval.csv"):
@@ -356,34 +439,47 @@ def test_end_to_end_files(tmp_path, env_id):
     assert summary["code_sha256"] == sha256 == json.loads((run_dir / "eval.json").read_text())["code_sha256"]
     # the console: the budget, the std schedule, the threshold's source first; what happened last
     out, test = r.stdout.splitlines(), json.loads((run_dir / "eval.json").read_text())
-    assert out[:3] == [f"{env_id}, PPO_MS, seed 1: 6 iterations x 256 steps = 1,536 env steps (64 dropped: whole "
-                       "rollouts)", "std (Table 1, standard): 0.6, minus 0.05 every 250,000 steps, floor 0.1",
-                       "MS threshold: -1e+09 (--ms-threshold)"]
+    assert out[:3] == [
+        f"{env_id}, PPO_MS, seed 1: 6 iterations x 256 steps = 1,536 env steps (64 dropped: whole rollouts)",
+        "std (Table 1, standard): 0.6, minus 0.05 every 250,000 steps, floor 0.1",
+        "MS threshold: -1e+09 (--ms-threshold)",
+    ]
     assert out[-5:] == [
         f"run folder: {run_dir}",
-        "training return, the behaviour policy (sampled with std 0.6; once MS is active, 5% of the actions from MS):",
-        f"  last 10 episodes {summary['final_avg_return']:.1f}, best episode {summary['best_return']:.1f} (of "
-        f"{summary['episodes']})",
+        "training return, the behaviour policy (sampled with std 0.6; once MS is active, "
+        "5% of the actions from MS):",
+        f"  last 10 episodes {summary['final_avg_return']:.1f}, "
+        f"best episode {summary['best_return']:.1f} (of {summary['episodes']})",
         f"MS: active from step 256 of 1,536, drew {summary['ms_sample_fraction']:.1%} of the actions since",
-        f"noisy test, the agent alone (mean action): mean {test['mean']:.1f} of 2 episodes (mixed)"]
+        f"noisy test, the agent alone (mean action): mean {test['mean']:.1f} of 2 episodes (mixed)",
+    ]
     assert f"{run_dir / 'eval.json'}" in r.stdout
     assert r.stderr.count("is out of date") == (env_id.endswith("-v4"))  # gymnasium's v4 warning: once
 
 
 def test_the_console_says_why_ms_never_activated_and_run_folders_suit_every_file_system(tmp_path, capsys):
     """gymnasium's module:Env-v0 form makes a folder name without the colon; MS's threshold out of reach."""
-    args = tiny_args(tmp_path, env_id="gymnasium.envs.classic_control:Pendulum-v1", ppo_best_return="1e9",
-                     ms_threshold_factor=0.5, run_name=None)
+    args = tiny_args(
+        tmp_path,
+        env_id="gymnasium.envs.classic_control:Pendulum-v1",
+        ppo_best_return="1e9",
+        ms_threshold_factor=0.5,
+        run_name=None,
+    )
     summary = ppo_ms.train(args)
     (run_dir,) = tmp_path.iterdir()
     assert run_dir.name.startswith("gymnasium.envs.classic_control_Pendulum-v1__ppo_ms__1__")
     out = capsys.readouterr().out.splitlines()
-    assert out[2] == "MS threshold: 500000000.0, Eq. 5.1 with factor 0.5 on PPO's best 1e+09 (--ppo-best-return)"
+    assert (
+        out[2] == "MS threshold: 500000000.0, Eq. 5.1 with factor 0.5 on PPO's best 1e+09 (--ppo-best-return)"
+    )
     assert summary["ms_active_from_step"] is None and summary["best_return"] < 0
     assert out[-3:] == [
-        f"  last 10 episodes {summary['final_avg_return']:.1f}, best episode {summary['best_return']:.1f} (of "
-        f"{summary['episodes']})",
-        f"MS: never active: best episode {summary['best_return']:.1f} < threshold 500000000.0", "no test"]
+        f"  last 10 episodes {summary['final_avg_return']:.1f}, "
+        f"best episode {summary['best_return']:.1f} (of {summary['episodes']})",
+        f"MS: never active: best episode {summary['best_return']:.1f} < threshold 500000000.0",
+        "no test",
+    ]
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -436,11 +532,29 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, flags, words):
 
 # Each checked flag's interval, written out here rather than read from ppo_ms.INTERVALS
 CHECKED_INTERVALS = {
-    "gamma": "(0, 1]", "gae_lambda": "[0, 1]", "ms_p": "[0, 1]", "ms_threshold_factor": "[0, 1)",
+    "gamma": "(0, 1]",
+    "gae_lambda": "[0, 1]",
+    "ms_p": "[0, 1]",
+    "ms_threshold_factor": "[0, 1)",
     **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
-    **dict.fromkeys(["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
-                     "ms_dataset_size", "torch_threads", "video_episodes", "learning_rate", "clip_coef",
-                     "max_grad_norm", "target_kl"], "(0, inf)")}
+    **dict.fromkeys(
+        [
+            "total_timesteps",
+            "num_envs",
+            "num_steps",
+            "num_minibatches",
+            "update_epochs",
+            "ms_dataset_size",
+            "torch_threads",
+            "video_episodes",
+            "learning_rate",
+            "clip_coef",
+            "max_grad_norm",
+            "target_kl",
+        ],
+        "(0, inf)",
+    ),
+}
 
 
 def test_check_args_at_both_ends_of_every_interval():
@@ -451,10 +565,12 @@ def test_check_args_at_both_ends_of_every_interval():
     int_flags = {f.name for f in dataclasses.fields(Args) if f.type is int}
     wrong = []
     for name, interval in CHECKED_INTERVALS.items():
-        def step(x, towards):
+
+        def step(x, towards, name=name):  # name bound now: this iteration's flag
             if name in int_flags:
                 return int(x + math.copysign(1, towards))
             return float(np.nextafter(x, towards))
+
         low, high = (float(x) for x in interval[1:-1].split(","))
         ends = ((low, interval[0] == "[", math.inf), (high, interval[-1] == "]", -math.inf))
         for end, closed, inward in ((e, c, i) for e, c, i in ends if math.isfinite(e)):
@@ -518,8 +634,19 @@ def test_saved_agent_acts_identically_and_normaliser_is_frozen(checkpoint):
 
 
 def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
-    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "7",
-                 "--output-dir", str(tmp_path), "--run-name", "evaluated"])
+    ppo_ms.main(
+        [
+            "--eval-only",
+            "--checkpoint",
+            str(checkpoint),
+            "--eval-episodes",
+            "7",
+            "--output-dir",
+            str(tmp_path),
+            "--run-name",
+            "evaluated",
+        ]
+    )
     assert "median" in capsys.readouterr().out
     stats = json.loads((tmp_path / "evaluated" / "eval.json").read_text())
     with open(tmp_path / "evaluated" / "eval.csv") as f:
@@ -531,8 +658,9 @@ def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
     assert stats["median"] == pytest.approx(np.median(returns))
     assert stats["max"] == returns.max() and stats["min"] == returns.min()
     # beside the checkpoint when no run name is given
-    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
-                 "--eval-noise", "none"])
+    ppo_ms.main(
+        ["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2", "--eval-noise", "none"]
+    )
     clean = json.loads((tmp_path / "run" / "eval_clean.json").read_text())  # the clean test's own files
     assert clean["noise"] == "none" and not (tmp_path / "run" / "eval.json").exists()
     assert (tmp_path / "run" / "eval_clean.csv").read_text().count("\n") == 3
@@ -544,9 +672,11 @@ def test_bad_checkpoints(tmp_path, capsys, checkpoint):
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"not a checkpoint")
     (tmp_path / "empty_run").mkdir()
-    for flags, words in ((["--checkpoint", str(bad)], "not an agent.pt of ppo_ms.py"),
-                         (["--checkpoint", str(tmp_path / "empty_run")], "empty_run/agent.pt' does not exist"),
-                         (["--checkpoint", str(checkpoint), "--env-id", "HalfCheetah-v4"], "sizes")):
+    for flags, words in (
+        (["--checkpoint", str(bad)], "not an agent.pt of ppo_ms.py"),
+        (["--checkpoint", str(tmp_path / "empty_run")], "empty_run/agent.pt' does not exist"),
+        (["--checkpoint", str(checkpoint), "--env-id", "HalfCheetah-v4"], "sizes"),
+    ):
         with pytest.raises(SystemExit) as exit_info:
             ppo_ms.main(["--eval-only", *flags])
         assert exit_info.value.code == 2
@@ -566,6 +696,7 @@ def test_save_best_writes_at_each_new_maximum_of_the_10_episode_mean(tmp_path, m
         def __init__(self, *a):
             super().__init__(*a)
             runs.append(self)
+
     real_log, real_save = ppo_ms.log_iteration, ppo_ms.save_agent
 
     def watched_log(*a):
@@ -575,6 +706,7 @@ def test_save_best_writes_at_each_new_maximum_of_the_10_episode_mean(tmp_path, m
     def watched_save(path, agent, ms, args):
         saved.append((len(episodes), os.path.basename(path), copy.deepcopy(agent.state_dict())))
         real_save(path, agent, ms, args)
+
     watched = {"RunState": Recorded, "log_iteration": watched_log, "save_agent": watched_save}
     for name, replacement in watched.items():
         monkeypatch.setattr(ppo_ms, name, replacement)
@@ -598,6 +730,7 @@ def test_inverted_pendulum_checkpoint_without_norm_obs_acts_as_the_agent_in_memo
         def __init__(self, *a):
             super().__init__(*a)
             made.append(self)
+
     monkeypatch.setattr(ppo_ms, "Agent", Recorded)
     ppo_ms.train(tiny_args(tmp_path, env_id="InvertedPendulum-v4", norm_obs=False, ms_threshold=-1e9))
     trained = made[0]
@@ -634,19 +767,36 @@ def test_noisy_test_episode_k_starts_from_reset_eval_seed_plus_k(tmp_path, monke
 
 
 def test_sigint_keeps_checkpoint_and_logs(tmp_path):
-    flags = ["--total-timesteps", "2000000", "--output-dir", str(tmp_path), "--run-name", "stopped",
-             "--ms-threshold", "-1e9", "--num-steps", "256", "--no-progress"]
+    flags = [
+        "--total-timesteps",
+        "2000000",
+        "--output-dir",
+        str(tmp_path),
+        "--run-name",
+        "stopped",
+        "--ms-threshold",
+        "-1e9",
+        "--num-steps",
+        "256",
+        "--no-progress",
+    ]
     # SIGINT as a terminal sends it: a shell that starts pytest in the background (`pytest &`) makes it
     # ignored, the child inherits that, and Python then never turns it into KeyboardInterrupt
-    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags], cwd=HERE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"},
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        [sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags],
+        cwd=HERE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     progress = tmp_path / "stopped" / "progress.csv"
     deadline = time.time() + 900  # a hang guard only: the signal waits for the rows, however slow the machine
 
     def progress_rows():
         return len(progress.read_text().splitlines()) - 1 if progress.exists() else 0
+
     try:  # a failed test must not leave a 2M-step training behind
         while progress_rows() < 2 and proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)
@@ -672,6 +822,7 @@ def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monke
     def broken_update(*a):
         inside.append(signal.getsignal(signal.SIGTERM))
         raise RuntimeError("a bug inside the loop")
+
     monkeypatch.setattr(ppo_ms, "update", broken_update)
     own = lambda signum, frame: None  # noqa: E731
     previous = signal.signal(signal.SIGTERM, own)
@@ -739,7 +890,10 @@ def test_eq_4_3_denominator_is_the_behaviour_density(mode):
     obs = torch.from_numpy(r.obs.reshape(-1, agent.obs_dim))
     with torch.no_grad():  # recomputed from the stored rollout, in float64 numpy
         mu_agent = agent.mean_action(obs).double().numpy()
-    log_n = lambda mu: (-0.5 * ((a - mu) / std) ** 2 - math.log(std * math.sqrt(2 * math.pi))).sum(-1)
+
+    def log_n(mu):
+        return (-0.5 * ((a - mu) / std) ** 2 - math.log(std * math.sqrt(2 * math.pi))).sum(-1)
+
     use_agent = r.use_agent.reshape(-1)
     if mode == "inactive":
         expected, drawer_mean = log_n(mu_agent), mu_agent
@@ -788,7 +942,10 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     assert len(data) == len(states)
     optimizer = torch.optim.Adam(list(agent.parameters()) + list(ms.parameters()), lr=3e-3, eps=1e-5)
     ms_states, ms_actions = data.tensors()
-    mse = lambda: ((ms(agent.obs_norm(ms_states)) - ms_actions) ** 2).mean().item()
+
+    def mse():
+        return ((ms(agent.obs_norm(ms_states)) - ms_actions) ** 2).mean().item()
+
     before = mse()
     for _ in range(4):
         b = prepare_batch(agent, None, r, 0.3, args)
@@ -807,7 +964,7 @@ def test_dataset_ms_holds_executed_actions_with_their_states():
     n = len(states)  # the stored episodes are the rollout's first n steps, in order
     np.testing.assert_array_equal(states, r.obs[:n, 0])
     np.testing.assert_array_equal(actions, np.clip(r.actions[:n, 0], -1.0, 1.0))
-    assert r.dones[n - 1, 0] and not r.dones[:n - 1, 0].all()
+    assert r.dones[n - 1, 0] and not r.dones[: n - 1, 0].all()
 
 
 # ----------------------------------------------------------------------------- learning: what update() does
@@ -827,8 +984,12 @@ class RecordingAdam(torch.optim.Adam):
         super().__init__([p for part in self.parts for p in part], lr=lr, eps=1e-5)
 
     def step(self, closure=None):
-        self.grad_norms.append([torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in part])).item()
-                                for part in self.parts])
+        self.grad_norms.append(
+            [
+                torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in part])).item()
+                for part in self.parts
+            ]
+        )
         return super().step(closure)
 
 
@@ -855,6 +1016,7 @@ def test_one_update_lowers_both_losses_and_moves_the_log_probs_with_the_advantag
         with torch.no_grad():
             above = b["actions"][:, 0] > agent0.actor_mean(b["nobs"])[:, 0]
         b["advantages"] = torch.where(above, 1.0, -1.0)
+
     agent, b, _, _ = one_update(learning_rollout, edit)
     advantages = (b["advantages"] - b["advantages"].mean()) / b["advantages"].std()
 
@@ -864,6 +1026,7 @@ def test_one_update_lowers_both_losses_and_moves_the_log_probs_with_the_advantag
             pg_loss, _ = clipped_policy_loss(logprob, b["behavior_lp"], advantages, 0.2)
             v_loss = ppo_ms.value_loss(net.critic(b["nobs"]).view(-1), b["values"], b["returns"], 0.2, False)
         return logprob, pg_loss.item(), v_loss.item()
+
     logprob_before, pg_before, v_before = losses(agent0)
     logprob_after, pg_after, v_after = losses(agent)
     assert pg_before == pytest.approx(0.0, abs=1e-4)  # ratio 1 on the batch it was drawn from
@@ -875,8 +1038,10 @@ def test_one_update_lowers_both_losses_and_moves_the_log_probs_with_the_advantag
 
 def test_the_critic_learns_the_returns_not_the_advantages(learning_rollout):
     """Returns 1 above the old values and advantages 1 below them: the values must rise."""
+
     def edit(b):
         b["returns"], b["advantages"] = b["values"] + 1.0, b["values"] - 1.0
+
     agent0 = learning_rollout[0]
     agent, b, _, _ = one_update(learning_rollout, edit)
     with torch.no_grad():
@@ -934,8 +1099,10 @@ def test_norm_adv_normalises_each_minibatch_of_advantages(learning_rollout):
     for norm_adv in (True, False):
         actors = []
         for scale, shift in ((1.0, 0.0), (3.0, 5.0)):
-            def edit(b):
+
+            def edit(b, scale=scale, shift=shift):  # this iteration's values, bound now
                 b["advantages"] = scale * (b["advantages"] - b["advantages"].mean()) + shift
+
             agent, _, _, _ = one_update(learning_rollout, edit, norm_adv=norm_adv)
             actors.append(torch.cat([p.detach().flatten() for p in agent.actor_mean.parameters()]))
         gap = (actors[0] - actors[1]).abs().max().item()
@@ -951,6 +1118,7 @@ def test_learning_rate_anneals_linearly_or_stays(tmp_path, monkeypatch, anneal):
     def watched_update(agent, ms, optimizer, *a):
         used.append([group["lr"] for group in optimizer.param_groups])
         return real_update(agent, ms, optimizer, *a)
+
     monkeypatch.setattr(ppo_ms, "update", watched_update)
     ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, learning_rate=1e-3, anneal_lr=anneal))
     n = 512 // 128
@@ -975,8 +1143,9 @@ class RewardRecorder(gym.Wrapper):
 @pytest.fixture(scope="module")
 def pendulum_rollout():
     """InvertedPendulum with a 7-step time limit: episodes end both by falling and by the limit."""
-    envs, agent, _, run, args = phase_setup("InvertedPendulum-v4", num_envs=3, max_episode_steps=7,
-                                            num_steps=96)
+    envs, agent, _, run, args = phase_setup(
+        "InvertedPendulum-v4", num_envs=3, max_episode_steps=7, num_steps=96
+    )
     envs = [RewardRecorder(env) for env in envs]
     scaler = ppo_ms.RewardScaler(3, args.gamma)
     r = collect_rollout(envs, agent, None, None, scaler, run, 0.8, args, torch.Generator())
@@ -989,7 +1158,10 @@ def pendulum_rollout():
 def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
     agent, r, args, _, _ = pendulum_rollout
     b = prepare_batch(agent, None, r, 0.8, args)
-    value = lambda o: agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
+
+    def value(o):
+        return agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
+
     adv, ret = b["advantages"].numpy().reshape(r.rewards.shape), b["returns"].numpy().reshape(r.rewards.shape)
     T, N = r.rewards.shape
     with torch.no_grad():
@@ -1061,6 +1233,7 @@ def test_obs_normaliser_updates_once_per_iteration_after_the_update(tmp_path, mo
     def watched_norm_update(self, raw_obs):
         calls.append(raw_obs.clone())
         real_norm_update(self, raw_obs)
+
     monkeypatch.setattr(ppo_ms, "update", watched_update)
     monkeypatch.setattr(ppo_ms.ObsNormalizer, "update", watched_norm_update)
     ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9))
@@ -1092,9 +1265,11 @@ def test_dynamic_threshold_drops_what_falls_below(tmp_path, monkeypatch):
         def end_episode(self, env_index, episode_return, threshold):
             ended.append((float(episode_return), threshold))
             super().end_episode(env_index, episode_return, threshold)
+
     monkeypatch.setattr(ppo_ms, "MSDataset", Recorded)
-    s = ppo_ms.train(tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8,
-                               total_timesteps=1024))
+    s = ppo_ms.train(
+        tiny_args(tmp_path, ms_threshold_mode="dynamic", ms_threshold_factor=0.8, total_timesteps=1024)
+    )
     final = threshold_ms(s["best_return"], 0.8)
     assert s["ms_threshold"] == pytest.approx(final)
     best = -math.inf
@@ -1107,8 +1282,9 @@ def test_dynamic_threshold_drops_what_falls_below(tmp_path, monkeypatch):
 
 
 def test_table_4_counts_clipped_samples_by_drawing_policy():
-    envs, agent, ms, run, args = phase_setup(ms_value=0.9, ms_p=0.7, behavior_logprob="selected",
-                                             update_epochs=1)
+    envs, agent, ms, run, args = phase_setup(
+        ms_value=0.9, ms_p=0.7, behavior_logprob="selected", update_epochs=1
+    )
     std = 0.05
     r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(2))
     b = prepare_batch(agent, ms, r, std, args)
@@ -1166,8 +1342,9 @@ def test_sec_7_the_test_acts_with_the_agents_mean_action(monkeypatch, noise, che
     RecordingEnv.steps = []
     perturbed = []
     real_perturb = ppo_ms.perturb_state
-    monkeypatch.setattr(ppo_ms, "perturb_state", lambda s, rng, n: perturbed.append(real_perturb(s, rng, n))
-                        or perturbed[-1])
+    monkeypatch.setattr(
+        ppo_ms, "perturb_state", lambda s, rng, n: perturbed.append(real_perturb(s, rng, n)) or perturbed[-1]
+    )
     returns, _ = ppo_ms.evaluate(agent, "Hopper-v4", 2, noise, 0)
     raw = np.array([s for s, _ in RecordingEnv.steps])
     actions = np.array([a for _, a in RecordingEnv.steps])
@@ -1201,8 +1378,9 @@ def test_noise_is_uniform_over_its_whole_range():
 
 # ----------------------------------------------------------------------------- speed code and its reference
 @settings(max_examples=30, deadline=None)
-@given(obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6),
-       norm_obs=st.booleans())
+@given(
+    obs_dim=st.integers(1, 20), act_dim=st.integers(1, 8), seed=st.integers(0, 10**6), norm_obs=st.booleans()
+)
 def test_numpy_policy_equals_the_torch_actor(obs_dim, act_dim, seed, norm_obs):
     gen = torch.Generator().manual_seed(seed)
     agent = Agent(obs_dim, act_dim, norm_obs)
@@ -1252,17 +1430,47 @@ def test_numpy_policy_refuses_other_architectures():
 
 # ----------------------------------------------------------------------------- using a trained agent
 def test_eval_episodes_zero_means_no_test(tmp_path):
-    ppo_ms.main(["--no-ms", "--total-timesteps", "256", "--num-steps", "256", "--num-minibatches", "4",
-                 "--update-epochs", "1", "--eval-episodes", "0", "--output-dir", str(tmp_path),
-                 "--run-name", "r", "--no-progress"])  # in the process: end_to_end runs the CLI
+    ppo_ms.main(
+        [
+            "--no-ms",
+            "--total-timesteps",
+            "256",
+            "--num-steps",
+            "256",
+            "--num-minibatches",
+            "4",
+            "--update-epochs",
+            "1",
+            "--eval-episodes",
+            "0",
+            "--output-dir",
+            str(tmp_path),
+            "--run-name",
+            "r",
+            "--no-progress",
+        ]
+    )  # in the process: end_to_end runs the CLI
     assert (tmp_path / "r" / "summary.json").is_file() and not (tmp_path / "r" / "eval.json").exists()
 
 
 def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch, checkpoint):
     import imageio_ffmpeg
+
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # and main()'s setdefault stays here
-    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2",
-                 "--capture-video", "--video-episodes", "1", "--eval-noise", "none"])
+    ppo_ms.main(
+        [
+            "--eval-only",
+            "--checkpoint",
+            str(checkpoint),
+            "--eval-episodes",
+            "2",
+            "--capture-video",
+            "--video-episodes",
+            "1",
+            "--eval-noise",
+            "none",
+        ]
+    )
     out = capsys.readouterr().out
     video = tmp_path / "run" / "videos" / "episode-0.mp4"
     assert video.stat().st_size > 0 and not (tmp_path / "run" / "videos" / "episode-1.mp4").exists()
@@ -1287,9 +1495,23 @@ def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
         pytest.skip("X rendering works here: MUJOCO_GL=glx is a GL backend on this machine")
     # mujoco loads glx; gymnasium renders with none
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "glx"}
-    r = subprocess.run([sys.executable, os.path.join(HERE, "ppo_ms.py"), "--eval-only", "--checkpoint",
-                        str(checkpoint), "--eval-episodes", "1", "--capture-video"],
-                       capture_output=True, text=True, timeout=120, env=env, cwd=HERE)
+    r = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(HERE, "ppo_ms.py"),
+            "--eval-only",
+            "--checkpoint",
+            str(checkpoint),
+            "--eval-episodes",
+            "1",
+            "--capture-video",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        cwd=HERE,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
 
@@ -1360,8 +1582,9 @@ def test_every_committed_agent_acts_as_its_act_check_records():
     """Portable: states and actions recorded on one machine, act() recomputed here within ACT_ATOL."""
     paths = committed_agents()
     assert len(paths) == 60
-    gaps = {os.path.basename(os.path.dirname(p)): act_gap(ppo_ms.load_agent(p)[0], act_check_of(p))
-            for p in paths}
+    gaps = {
+        os.path.basename(os.path.dirname(p)): act_gap(ppo_ms.load_agent(p)[0], act_check_of(p)) for p in paths
+    }
     assert max(gaps.values()) < ACT_ATOL, {name: gap for name, gap in gaps.items() if gap >= ACT_ATOL}
 
 
@@ -1370,9 +1593,14 @@ def test_the_act_check_holds_under_another_kernel_mode():
     check above, run again in a process under each of two other modes."""
     check = f"{os.path.abspath(__file__)}::test_every_committed_agent_acts_as_its_act_check_records"
     for mode in ("COMPATIBLE", "AVX2"):
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", check],
-                           capture_output=True, text=True, cwd=HERE, timeout=300,
-                           env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"})
+        r = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", check],
+            capture_output=True,
+            text=True,
+            cwd=HERE,
+            timeout=300,
+            env={**os.environ, "MKL_CBWR": mode, "OMP_NUM_THREADS": "1"},
+        )
         assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout + r.stderr
 
 
@@ -1395,12 +1623,15 @@ def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):
 
     def normaliser_reset(ckpt):
         ckpt["agent"].update({"obs_norm.mean": torch.zeros(11), "obs_norm.var": torch.ones(11)})
-    wrong = {"another seed": ppo_ms.load_agent(right.replace("s1", "s2"))[0],
-             "another env": ppo_ms.load_agent(right.replace("Hopper", "HalfCheetah"))[0],
-             "another method": ppo_ms.load_agent(right.replace("ppo_ms", "ppo"))[0],
-             "normaliser not restored": edited(normaliser_reset),
-             "normaliser off": edited(lambda ckpt: ckpt["args"].update(norm_obs=False)),
-             "MS's weights as the actor's": edited(ms_as_actor)}
+
+    wrong = {
+        "another seed": ppo_ms.load_agent(right.replace("s1", "s2"))[0],
+        "another env": ppo_ms.load_agent(right.replace("Hopper", "HalfCheetah"))[0],
+        "another method": ppo_ms.load_agent(right.replace("ppo_ms", "ppo"))[0],
+        "normaliser not restored": edited(normaliser_reset),
+        "normaliser off": edited(lambda ckpt: ckpt["args"].update(norm_obs=False)),
+        "MS's weights as the actor's": edited(ms_as_actor),
+    }
     for what, agent in wrong.items():
         assert act_gap(agent, check) > 100 * ACT_ATOL, what
     # the bounds: an agent of a [-3, 3] env whose mean action is 0.6, saved, with its act_check from report.py
@@ -1411,6 +1642,7 @@ def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):
     ppo_ms.save_agent(str(tmp_path / "bounded.pt"), agent, None, Args(env_id="InvertedPendulum-v4"))
     sys.path.insert(0, os.path.join(HERE, "tools"))
     import report
+
     bounded = report.act_check(ppo_ms.load_agent(str(tmp_path / "bounded.pt"))[0], "InvertedPendulum-v4")
     assert np.shape(bounded["states"]) == (16, 4)
     np.testing.assert_allclose(bounded["actions"], 1.8, rtol=1e-5)

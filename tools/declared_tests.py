@@ -6,6 +6,7 @@ tables from these functions; tools/test_report.py checks them against hand compu
 One run (one seed, one agent) is the unit. A PPO_MS run and the PPO run of the same env, preset and seed form
 a pair; d = (x_PPO_MS - x_PPO) / (m_e - random_e), m_e PPO's mean over seeds on env e (scale()).
 """
+
 import warnings
 
 import numpy as np
@@ -22,7 +23,8 @@ PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")
 OWN_FAMILY = ("clean_mean",)
 NORMALISED_BY = {"clean_mean": "final_avg_return"}
 # The declared tests (results/README.md): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS
-# pairs, else PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from default_rng(TEST_SEED)
+# pairs, else PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from
+# default_rng(TEST_SEED)
 EXACT_MAX_PAIRS, PERMUTATIONS, TEST_RESAMPLES, TEST_SEED, ALPHA, TIE = 16, 100_000, 10_000, 0, 0.05, 1e-9
 
 
@@ -110,7 +112,7 @@ def label_permutation_p(samples):
     stat = np.zeros(PERMUTATIONS)
     for a, b in samples:
         pool = rng.permuted(np.tile(np.concatenate([a, b]), (PERMUTATIONS, 1)), axis=1)
-        stat += (pool[:, :len(a)].mean(1) - pool[:, len(a):].mean(1)) / len(samples)
+        stat += (pool[:, : len(a)].mean(1) - pool[:, len(a) :].mean(1)) / len(samples)
     observed = np.mean([np.mean(a) - np.mean(b) for a, b in samples])
     return float((1 + np.sum(np.abs(stat) >= abs(observed) - TIE)) / (1 + PERMUTATIONS))
 
@@ -143,6 +145,7 @@ def holm(pvalues):
 def scipy_p(test, *samples, **kw):
     """A scipy.stats test's two-sided p, or None where it is undefined (all differences zero, ...)."""
     from scipy import stats
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -165,8 +168,12 @@ def unpaired_pooled_test(samples):
     resampled on its own) and its label-permutation p."""
     pairs = list(samples.values())
     strata = [(sign / len(pairs), x) for a, b in pairs for sign, x in ((1.0, a), (-1.0, b))]
-    return {"n": f"{sum(len(a) for a, _ in pairs)} vs {sum(len(b) for _, b in pairs)}",
-            "mean": weighted_mean(strata), "ci": bootstrap_ci(strata), "p": label_permutation_p(pairs)}
+    return {
+        "n": f"{sum(len(a) for a, _ in pairs)} vs {sum(len(b) for _, b in pairs)}",
+        "mean": weighted_mean(strata),
+        "ci": bootstrap_ci(strata),
+        "p": label_permutation_p(pairs),
+    }
 
 
 def outcome(p_adjusted, mean, name):

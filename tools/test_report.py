@@ -1,4 +1,5 @@
 """Tests of report.py and run_all.sh on fake run folders (and one tiny real study, QUICK=1)."""
+
 import contextlib
 import io
 import itertools
@@ -12,7 +13,6 @@ import types
 
 import numpy as np
 import pytest
-
 import report
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -21,10 +21,18 @@ ROOT = os.path.dirname(HERE)  # the repository: ppo_ms.py, run_all.sh, results/
 
 
 def run_all(tmp_path, **env):
-    env = {**os.environ, "PY": sys.executable, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg",
-           "OUT": str(tmp_path / "runs"), "RESULTS": str(tmp_path / "results"), **env}
-    return subprocess.run(["bash", os.path.join(ROOT, "run_all.sh")], capture_output=True, text=True,
-                          env=env, timeout=600)
+    env = {
+        **os.environ,
+        "PY": sys.executable,
+        "OMP_NUM_THREADS": "1",
+        "MPLBACKEND": "Agg",
+        "OUT": str(tmp_path / "runs"),
+        "RESULTS": str(tmp_path / "results"),
+        **env,
+    }
+    return subprocess.run(
+        ["bash", os.path.join(ROOT, "run_all.sh")], capture_output=True, text=True, env=env, timeout=600
+    )
 
 
 def run_report(*flags):
@@ -38,16 +46,37 @@ def run_report(*flags):
     return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
-def write_fake_run(root, env_id, exp_name, seed, final, returns, eval_returns, preset="standard",
-                   penalty_mean_gap=True, **summary):
+def write_fake_run(
+    root,
+    env_id,
+    exp_name,
+    seed,
+    final,
+    returns,
+    eval_returns,
+    preset="standard",
+    penalty_mean_gap=True,
+    **summary,
+):
     """A finished run's folder as ppo_ms.py writes it, named as run_all.sh names it."""
     run_dir = root / f"{env_id}__{exp_name}__{preset}__s{seed}"
     run_dir.mkdir(parents=True)
-    summary = {"env_id": env_id, "exp_name": exp_name, "seed": seed, "std_preset": preset,
-               "global_step": 3000, "final_avg_return": final, "best_return": max(returns),
-               "ms_sample_fraction": 0.05 * seed, "ms_clip_share": 0.1 * seed,
-               "ms_active_from_step": 1000 * seed, "interrupted": False,
-               "code_sha256": "c0de", "git_commit": "abc1234", **summary}
+    summary = {
+        "env_id": env_id,
+        "exp_name": exp_name,
+        "seed": seed,
+        "std_preset": preset,
+        "global_step": 3000,
+        "final_avg_return": final,
+        "best_return": max(returns),
+        "ms_sample_fraction": 0.05 * seed,
+        "ms_clip_share": 0.1 * seed,
+        "ms_active_from_step": 1000 * seed,
+        "interrupted": False,
+        "code_sha256": "c0de",
+        "git_commit": "abc1234",
+        **summary,
+    }
     (run_dir / "summary.json").write_text(json.dumps(summary))
     with open(run_dir / "progress.csv", "w") as f:
         f.write("global_step,episodic_return,penalty" + (",penalty_mean_gap\n" if penalty_mean_gap else "\n"))
@@ -56,16 +85,25 @@ def write_fake_run(root, env_id, exp_name, seed, final, returns, eval_returns, p
             f.write(f"{1000 * (k + 1)},{ret},{0.1 / (k + 1)}{gap}\n")
     with open(run_dir / "eval.csv", "w") as f:
         f.write("episode,return,length\n" + "".join(f"{k},{r!r},10\n" for k, r in enumerate(eval_returns)))
-    (run_dir / "eval.json").write_text(json.dumps({"noise": "mixed", "episodes": len(eval_returns),
-                                                   "mean": float(np.mean(eval_returns))}))
+    (run_dir / "eval.json").write_text(
+        json.dumps({"noise": "mixed", "episodes": len(eval_returns), "mean": float(np.mean(eval_returns))})
+    )
     return run_dir
 
 
 def fake_group(root, env_id, exp_name, finals, offset=0.0, **kw):
     """One fake run per seed 1..n; the noisy-test episodes are final + offset -1, +0, +1."""
     for seed, final in enumerate(finals, start=1):
-        write_fake_run(root, env_id, exp_name, seed, final, [1.0, final, 2.0],
-                       [final + offset + d for d in (-1.0, 0.0, 1.0)], **kw)
+        write_fake_run(
+            root,
+            env_id,
+            exp_name,
+            seed,
+            final,
+            [1.0, final, 2.0],
+            [final + offset + d for d in (-1.0, 0.0, 1.0)],
+            **kw,
+        )
 
 
 def report_of(root, out, expect=(), figures=False):
@@ -76,24 +114,30 @@ def report_of(root, out, expect=(), figures=False):
 def section(lines, title):
     """The lines of one section of results.md: from its title to the next."""
     start = lines.index(title) + 1
-    return lines[start:next((k for k in range(start, len(lines)) if lines[k].startswith("## ")), len(lines))]
+    return lines[
+        start : next((k for k in range(start, len(lines)) if lines[k].startswith("## ")), len(lines))
+    ]
 
 
 def row(lines, env, method, section=None):
     start = lines.index(section) if section else 0
-    line = next(l for l in lines[start:] if l.startswith(f"| {env} | {method} |"))
+    line = next(candidate for candidate in lines[start:] if candidate.startswith(f"| {env} | {method} |"))
     return [c.strip() for c in line.split("|")]
 
 
-TABLE2, TABLE3 = "## Table 2: final average training return", "## Table 3: noisy test, one value per agent " \
-                                                                 "(its mean over episodes)"
+TABLE2, TABLE3 = (
+    "## Table 2: final average training return",
+    "## Table 3: noisy test, one value per agent (its mean over episodes)",
+)
 AGGREGATE = "## IQM over envs of normalised scores"
 PRIMARY = "## Primary tests: PPO_MS against PPO, paired by seed, pooled over envs"
 ROBUSTNESS = "## Robustness of the normalisation: PPO_MS against PPO"
 SECONDARY = "## Secondary test: PPO_MS dynamic against PPO, unpaired, pooled over envs"
 PER_ENV = "## Per env: {} against PPO, {}: {}"
-PAIRED_FINAL, PAIRED_AUC, PAIRED_TEST = (PER_ENV.format("PPO_MS", "paired by seed", report.SCORES[s])
-                                         for s in ("final_avg_return", "auc", "test_mean"))
+PAIRED_FINAL, PAIRED_AUC, PAIRED_TEST = (
+    PER_ENV.format("PPO_MS", "paired by seed", report.SCORES[s])
+    for s in ("final_avg_return", "auc", "test_mean")
+)
 DYNAMIC_TEST = PER_ENV.format("PPO_MS dynamic", "unpaired", "noisy-test mean")
 
 
@@ -108,8 +152,9 @@ def test_run_all_dry_run_prints_the_grid_and_starts_nothing(tmp_path):
     assert len(runs) == 4 * 2 * 2 + 2 * 4 + 20 * 2
     assert sum("--no-ms" in c for c in runs) == 4 * 2 + 2
     with_threshold = [c for c in runs if "--exp-name ppo_ms" in c and "dynamic" not in c]
-    assert all("best-return" in c and "&& " in c and c.count("--ppo-best-return $t") == 1
-               for c in with_threshold)
+    assert all(
+        "best-return" in c and "&& " in c and c.count("--ppo-best-return $t") == 1 for c in with_threshold
+    )
     assert commands[-1].endswith(f"--out {tmp_path / 'results'} --primary ppo_ms --expect-seeds 2")
     assert not (tmp_path / "runs").exists()
 
@@ -127,13 +172,15 @@ def test_run_all_threshold_from_seed_or_all_and_dynamic_seeds(tmp_path):
     dynamic = sorted(n for n in names if "__ppo_ms_dynamic__" in n)
     # Ant: seeds 1-2 from DYNAMIC_SEEDS; Hopper: its question runs, seeds 1-3
     assert dynamic == [f"Ant-v4__ppo_ms_dynamic__standard__s{s}" for s in (1, 2)] + [
-        f"Hopper-v4__ppo_ms_dynamic__standard__s{s}" for s in (1, 2, 3)]
+        f"Hopper-v4__ppo_ms_dynamic__standard__s{s}" for s in (1, 2, 3)
+    ]
     assert all("--ms-threshold-mode dynamic" in c and "best-return" not in c for c in runs if "dynamic" in c)
     assert r.stdout.splitlines()[-1].endswith("--expect-seeds 3 --expect-seeds ppo_ms_dynamic=2")
     every = run_all(tmp_path, DRY_RUN="1", SEEDS="3", ENVS="Hopper-v4", THRESHOLD_FROM="all")
     calls = [c for c in every.stdout.splitlines() if "best-return" in c]
-    assert calls and all("--expect-seeds 3 " in c and " --seed" not in c.split("best-return")[1].split(")")[0]
-                         for c in calls)
+    assert calls and all(
+        "--expect-seeds 3 " in c and " --seed" not in c.split("best-return")[1].split(")")[0] for c in calls
+    )
     assert run_all(tmp_path, DRY_RUN="1", THRESHOLD_FROM="some").returncode == 2
 
 
@@ -172,26 +219,45 @@ def fake_python(tmp_path):
 
 def test_run_all_names_failed_runs_and_holds_back_their_partners(tmp_path):
     failing = "Hopper-v4__ppo__standard__s2"
-    r = run_all(tmp_path, PY=fake_python(tmp_path), ENVS="Hopper-v4 Ant-v4", SEEDS="2", FAIL=failing,
-                RECORDS=str(tmp_path / "records"))
+    r = run_all(
+        tmp_path,
+        PY=fake_python(tmp_path),
+        ENVS="Hopper-v4 Ant-v4",
+        SEEDS="2",
+        FAIL=failing,
+        RECORDS=str(tmp_path / "records"),
+    )
     assert r.returncode != 0
     log = tmp_path / "runs" / f"{failing}.log"
     assert failing in r.stderr and str(log) in r.stderr and "this run fails" in log.read_text()
     partner = "Hopper-v4__ppo_ms__standard__s2"  # its threshold's run failed: it must not start
     assert partner in r.stderr and not (tmp_path / "runs" / partner).exists()
-    summary = lambda name: json.loads((tmp_path / "runs" / name / "summary.json").read_text())
+
+    def summary(name):
+        return json.loads((tmp_path / "runs" / name / "summary.json").read_text())
+
     assert summary("Hopper-v4__ppo_ms__standard__s1")["ppo_best_return"] == 100.0  # seed 1's, not seed 2's
     assert summary("Ant-v4__ppo_ms__standard__s2")["ppo_best_return"] == 200.0
     records = sorted(os.listdir(tmp_path / "records"))
     assert failing not in records and partner not in records and len(records) == 6
-    assert sorted(os.listdir(tmp_path / "records" / records[0])) == ["eval.csv", "eval.json", "progress.csv",
-                                                                    "summary.json"]
+    assert sorted(os.listdir(tmp_path / "records" / records[0])) == [
+        "eval.csv",
+        "eval.json",
+        "progress.csv",
+        "summary.json",
+    ]
     assert failing in (tmp_path / "results" / "results.md").read_text()  # the report lists it too
 
 
 def test_run_all_threshold_from_all_needs_every_ppo_seed(tmp_path):
-    r = run_all(tmp_path, PY=fake_python(tmp_path), ENVS="Hopper-v4 Ant-v4", SEEDS="2", THRESHOLD_FROM="all",
-                FAIL="Hopper-v4__ppo__standard__s2")
+    r = run_all(
+        tmp_path,
+        PY=fake_python(tmp_path),
+        ENVS="Hopper-v4 Ant-v4",
+        SEEDS="2",
+        THRESHOLD_FROM="all",
+        FAIL="Hopper-v4__ppo__standard__s2",
+    )
     assert r.returncode != 0
     assert not (tmp_path / "runs" / "Hopper-v4__ppo_ms__standard__s1").exists()
     ant = json.loads((tmp_path / "runs" / "Ant-v4__ppo_ms__standard__s1" / "summary.json").read_text())
@@ -203,6 +269,7 @@ def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
     lines of QUICK=1 DRY_RUN=1 ./run_all.sh, phase 1's, then phase 2's (two at a time, as JOBS=2 would), then
     the report line, each by bash; then run_all.sh itself finds every run done and starts none."""
     from ppo_ms import threshold_ms
+
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     (fresh / "tools").mkdir()
@@ -210,13 +277,28 @@ def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
         shutil.copy2(os.path.join(ROOT, name), fresh / name)
     env = {k: v for k, v in os.environ.items() if k not in ("OUT", "RESULTS", "RECORDS")}
     env.update(PY=sys.executable, OMP_NUM_THREADS="1", MPLBACKEND="Agg", QUICK="1")
-    bash = lambda line: subprocess.Popen(["bash", "-c", line], cwd=fresh, env=env, stdout=subprocess.PIPE,
-                                         stderr=subprocess.STDOUT, text=True)
-    grid = subprocess.run(["bash", "run_all.sh"], cwd=fresh, env={**env, "DRY_RUN": "1"}, capture_output=True,
-                          text=True, timeout=60).stdout.splitlines()
+
+    def bash(line):
+        return subprocess.Popen(
+            ["bash", "-c", line],
+            cwd=fresh,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+
+    grid = subprocess.run(
+        ["bash", "run_all.sh"],
+        cwd=fresh,
+        env={**env, "DRY_RUN": "1"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    ).stdout.splitlines()
     phase1 = grid.index(next(line for line in grid if line.startswith("# phase 1")))
     phase2 = grid.index("# phase 2 (PPO_MS)")
-    phases = [grid[phase1 + 1:phase2], grid[phase2 + 1:-1]]
+    phases = [grid[phase1 + 1 : phase2], grid[phase2 + 1 : -1]]
     assert not (fresh / "runs").exists() and [len(p) for p in phases] == [2, 2] and "report.py" in grid[-1]
     for lines in phases:
         jobs = [bash(line) for line in lines]
@@ -228,8 +310,10 @@ def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
     report_job = bash(grid[-1])
     assert report_job.wait(timeout=600) == 0, report_job.communicate()[0]
     for env_id in ("Hopper-v4", "BipedalWalker-v3"):
-        summary = lambda m: json.loads((fresh / "runs" / f"{env_id}__{m}__standard__s1" / "summary.json")
-                                       .read_text())
+
+        def summary(m, env_id=env_id):  # this iteration's env, bound now
+            return json.loads((fresh / "runs" / f"{env_id}__{m}__standard__s1" / "summary.json").read_text())
+
         assert (fresh / "runs" / f"{env_id}__ppo_ms__standard__s1" / "eval.json").is_file()
         threshold = threshold_ms(summary("ppo")["best_return"], 0.8)  # from the PPO run of its seed
         assert summary("ppo_ms")["ms_threshold"] == pytest.approx(threshold)
@@ -240,8 +324,9 @@ def test_run_all_quick_dry_run_lines_phase_by_phase_in_a_fresh_folder(tmp_path):
     # resumable: run_all.sh finds every run done, trains none and reports again
     summaries = sorted((fresh / "runs").glob("*/summary.json"))
     written = [path.stat().st_mtime_ns for path in summaries]
-    again = subprocess.run(["bash", "run_all.sh"], cwd=fresh, env=env, capture_output=True, text=True,
-                           timeout=600)
+    again = subprocess.run(
+        ["bash", "run_all.sh"], cwd=fresh, env=env, capture_output=True, text=True, timeout=600
+    )
     assert again.returncode == 0, again.stderr
     assert len(summaries) == 4 and [path.stat().st_mtime_ns for path in summaries] == written
 
@@ -263,7 +348,9 @@ def test_report_tables_match_direct_computation(tmp_path):
     assert ms3[6] == "18.0, 28.0, 38.0, 48.0" and float(ms3[4]) == pytest.approx(33.0)
     assert ms3[8] == "+5.0, -5.0, +15.0, -55.0"
     assert float(ms3[7]) == 2420.57 and "Noise: mixed; episodes per agent: 3." in lines
-    table4 = next(l for l in lines if l.startswith("| Hopper-v4 | PPO_MS (4 of 4 seeds active) | 4 of 4 |"))
+    table4 = next(
+        line for line in lines if line.startswith("| Hopper-v4 | PPO_MS (4 of 4 seeds active) | 4 of 4 |")
+    )
     assert "12.50%" in table4 and "87.50%" in table4 and "25.00%" in table4  # mean of 0.05..0.20; 0.1..0.4
     assert "1000, 2000, 3000, 4000" in table4 and "Code: ppo_ms.py sha256 c0de (8 runs, git abc1234)." in text
     for name in ("curves.png", "violins.png", "penalty.png", "profile.png"):
@@ -277,7 +364,7 @@ def test_report_questions_table(tmp_path):
         fake_group(tmp_path / "runs", "Hopper-v4", method, finals, offset=1.0)
     lines = report_of(tmp_path / "runs", tmp_path / "out", figures=True)
     start = lines.index("## The study's questions")
-    rows = [l for l in lines[start:] if l.startswith("| Hopper-v4 |")]
+    rows = [line for line in lines[start:] if line.startswith("| Hopper-v4 |")]
     assert [r.split("|")[2].strip() for r in rows] == ["PPO", "PPO_MS", "PPO_MS dynamic"]
     dynamic = [c.strip() for c in rows[2].split("|")]
     assert dynamic[3] == "2 of 2" and float(dynamic[4]) == 6.0 and dynamic[5] == "n/a (n < 5)"
@@ -311,10 +398,23 @@ def test_probability_of_improvement_of_shifted_samples(tmp_path):
     fake_group(tmp_path / "runs", "Hopper-v4", "ppo_ms", (a + 10).tolist(), offset=-20.0)  # tested below PPO
     lines = report_of(tmp_path / "runs", tmp_path / "out")
     # | env | pairs | PPO mean | mean difference [95% CI] | pairs above 0 | p | Holm p | P, unpaired |
-    assert row(lines, "Hopper-v4", "5", PAIRED_FINAL)[3:] == ["3.0", "+10.0 [+10.0, +10.0]", "5 of 5",
-                                                             "0.0625", "0.0625", "1.00 [1.00, 1.00]", ""]
-    assert row(lines, "Hopper-v4", "5", PAIRED_TEST)[4:] == ["-10.0 [-10.0, -10.0]", "0 of 5", "0.0625",
-                                                            "0.0625", "0.00 [0.00, 0.00]", ""]
+    assert row(lines, "Hopper-v4", "5", PAIRED_FINAL)[3:] == [
+        "3.0",
+        "+10.0 [+10.0, +10.0]",
+        "5 of 5",
+        "0.0625",
+        "0.0625",
+        "1.00 [1.00, 1.00]",
+        "",
+    ]
+    assert row(lines, "Hopper-v4", "5", PAIRED_TEST)[4:] == [
+        "-10.0 [-10.0, -10.0]",
+        "0 of 5",
+        "0.0625",
+        "0.0625",
+        "0.00 [0.00, 0.00]",
+        "",
+    ]
 
 
 def test_small_groups_get_each_seed_not_an_iqm_or_ci(tmp_path):
@@ -331,18 +431,22 @@ def test_small_groups_get_each_seed_not_an_iqm_or_ci(tmp_path):
 
 def test_aggregate_over_envs_normalises_by_ppo_and_random(tmp_path):
     random = report.RANDOM_RETURN
-    for env, ppo, ms in (("Hopper-v4", [100.0, 300.0], [400.0, 500.0]),
-                         ("Ant-v4", [0.0, 20.0], [-46.95, 60.0])):
+    for env, ppo, ms in (
+        ("Hopper-v4", [100.0, 300.0], [400.0, 500.0]),
+        ("Ant-v4", [0.0, 20.0], [-46.95, 60.0]),
+    ):
         fake_group(tmp_path / "runs", env, "ppo", ppo)
         fake_group(tmp_path / "runs", env, "ppo_ms", ms)
     lines = report_of(tmp_path / "runs", tmp_path / "out")
-    expected = np.mean([(x - random["Hopper-v4"]) / (200.0 - random["Hopper-v4"]) for x in (400.0, 500.0)]
-                       + [(x - random["Ant-v4"]) / (10.0 - random["Ant-v4"]) for x in (-46.95, 60.0)])
+    expected = np.mean(
+        [(x - random["Hopper-v4"]) / (200.0 - random["Hopper-v4"]) for x in (400.0, 500.0)]
+        + [(x - random["Ant-v4"]) / (10.0 - random["Ant-v4"]) for x in (-46.95, 60.0)]
+    )
     ms = row(lines, "PPO_MS", "Ant-v4, Hopper-v4", AGGREGATE)
     assert ms[3] == "2" and ms[4] == f"mean {expected:.2f} (n < 5)"
-    ppo = next(l for l in lines if l.startswith("| PPO | Ant-v4, Hopper-v4 |"))
+    ppo = next(line for line in lines if line.startswith("| PPO | Ant-v4, Hopper-v4 |"))
     assert "| mean 1.00 (n < 5) |" in ppo
-    assert any("(x - random) / (PPO mean - random)" in l for l in lines)
+    assert any("(x - random) / (PPO mean - random)" in line for line in lines)
     # | score | test | pairs | mean of d [95% CI] | pairs above 0 | p | Holm p | result | P, unpaired, mean |
     both = row(lines, "final average training return", "primary", PRIMARY)
     # P = (1 + 2 of 4 pairs) / 2; by seed, PPO_MS is above PPO but for Ant's seed 1
@@ -364,7 +468,7 @@ def test_aggregate_over_envs_has_a_row_for_every_method_of_the_study(tmp_path):
     lines = report_of(tmp_path / "runs", tmp_path / "out")
     tuned = row(lines, "PPO_MS picked factor", "Ant-v4, Hopper-v4", AGGREGATE)
     assert tuned[3] == "2" and tuned[4] == "mean 1.00 (n < 5)"
-    assert not any(l.startswith("| PPO_MS factor 0.40 |") for l in section(lines, AGGREGATE))
+    assert not any(line.startswith("| PPO_MS factor 0.40 |") for line in section(lines, AGGREGATE))
 
 
 # ----------------------------------------------------------------------------- report.py: refusing, listing
@@ -374,8 +478,14 @@ def test_mixed_code_versions_are_refused_unless_allowed(tmp_path):
     refused = run_report("--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--no-figures")
     assert refused.returncode == 2 and refused.stderr.count("\n") == 1 and refused.stderr.startswith("error:")
     assert "aaaa" in refused.stderr and "bbbb" in refused.stderr and not (tmp_path / "out").exists()
-    allowed = run_report("--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
-                         "--allow-mixed-versions", "--no-figures")
+    allowed = run_report(
+        "--runs",
+        str(tmp_path / "runs"),
+        "--out",
+        str(tmp_path / "out"),
+        "--allow-mixed-versions",
+        "--no-figures",
+    )
     assert allowed.returncode == 0, allowed.stderr
     text = (tmp_path / "out" / "results.md").read_text()
     assert "sha256 aaaa (1 runs, git abc1234)" in text and "sha256 bbbb" in text
@@ -398,10 +508,12 @@ def test_unfinished_runs_are_listed_not_dropped(tmp_path):
     r = run_report("--runs", str(runs), "--out", str(tmp_path / "out"), "--no-figures")
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "out" / "results.md").read_text()
-    for name, why in (("Hopper-v4__ppo_ms__standard__s2", "no summary.json"),
-                      ("Hopper-v4__ppo_ms__standard__s3", "no summary.json"),
-                      ("Ant-v4__ppo__standard__s1", "interrupted"),
-                      ("Hopper-v4__ppo__standard__s3", "trained, no noisy test")):
+    for name, why in (
+        ("Hopper-v4__ppo_ms__standard__s2", "no summary.json"),
+        ("Hopper-v4__ppo_ms__standard__s3", "no summary.json"),
+        ("Ant-v4__ppo__standard__s1", "interrupted"),
+        ("Hopper-v4__ppo__standard__s3", "trained, no noisy test"),
+    ):
         assert f"| {name} | {why} |" in text and name in r.stderr
     assert str(runs / "Hopper-v4__ppo_ms__standard__s2.log") in text
     lines = text.splitlines()
@@ -421,12 +533,19 @@ def test_readme_block_is_replaced_between_the_markers_only(tmp_path):
     before, after = "# Title\n\nSome text.\n\n<!-- results:begin -->\n", "<!-- results:end -->\n\nMore text\n"
     readme = tmp_path / "README.md"
     readme.write_text(before + "old results\n" + after)
-    flags = ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--readme", str(readme),
-             "--no-figures"]
+    flags = [
+        "--runs",
+        str(tmp_path / "runs"),
+        "--out",
+        str(tmp_path / "out"),
+        "--readme",
+        str(readme),
+        "--no-figures",
+    ]
     assert run_report(*flags).returncode == 0
     text = readme.read_text()
     assert text.startswith(before) and text.endswith(after) and "old results" not in text
-    block = text[len(before):-len(after)]
+    block = text[len(before) : -len(after)]
     assert f"**{PRIMARY[3:]}**" in block and f"**{PAIRED_FINAL[3:]}**" in block
     assert "| Hopper-v4 | 2 | 1.5 | +2.0 (n < 5) | 2 of 2 |" in block and "Table 2" not in block
     assert "Code: ppo_ms.py sha256 c0de" in block and "Table 4" not in block and "`out/results.md`" in block
@@ -450,8 +569,10 @@ def test_best_return_of_one_seed(tmp_path):
     runs, _ = report.load_runs(str(tmp_path / "runs"))
     assert report.best_return(runs, "Hopper-v4", "standard", "ppo") == 80.0
     assert report.best_return(runs, "Hopper-v4", "standard", "ppo", seed=3) == 20.0
-    cli = lambda *flags: run_report("best-return", "--runs", str(tmp_path / "runs"), "--env-id", "Hopper-v4",
-                                    *flags)
+
+    def cli(*flags):
+        return run_report("best-return", "--runs", str(tmp_path / "runs"), "--env-id", "Hopper-v4", *flags)
+
     assert cli("--seed", "1").stdout.strip() == "50.0"
     missing = cli("--seed", "4")
     assert missing.returncode == 2 and missing.stderr.startswith("error:") and not missing.stdout
@@ -472,15 +593,26 @@ def test_penalty_figure_with_and_without_the_mean_gap_column(tmp_path):
 
 def test_filmstrip_of_a_video(tmp_path):
     import imageio.v2 as imageio
-    from PIL import Image
     import report
+    from PIL import Image
+
     frames = [np.full((48, 64, 3), 10 * k, np.uint8) for k in range(11)]  # frame k is grey level 10 k
     imageio.mimwrite(tmp_path / "v.mp4", frames, fps=10, macro_block_size=1)
-    report.main(["filmstrip", str(tmp_path / "v.mp4"), "--out", str(tmp_path / "strip.png"), "--frames", "3",
-                 "--height", "24"])
+    report.main(
+        [
+            "filmstrip",
+            str(tmp_path / "v.mp4"),
+            "--out",
+            str(tmp_path / "strip.png"),
+            "--frames",
+            "3",
+            "--height",
+            "24",
+        ]
+    )
     strip = np.asarray(Image.open(tmp_path / "strip.png"))
     assert strip.shape == (24, 3 * 32 + 2 * 4, 3)  # 3 tiles of 32 x 24 with 4-pixel gaps
-    levels = [strip[:, k * 36:k * 36 + 32].mean() for k in range(3)]
+    levels = [strip[:, k * 36 : k * 36 + 32].mean() for k in range(3)]
     assert levels == pytest.approx([0, 50, 100], abs=4)  # the first, middle and last frames
 
 
@@ -490,9 +622,20 @@ def test_run_all_counts_committed_records_as_finished(tmp_path):
     records = tmp_path / "records"
     name = "Hopper-v4__ppo__standard__s1"
     (records / name).mkdir(parents=True)
-    summary = dict(env_id="Hopper-v4", exp_name="ppo", seed=1, std_preset="standard", global_step=100,
-                   final_avg_return=5.0, best_return=777.0, ms_active_from_step=None, ms_sample_fraction=0.0,
-                   ms_clip_share=0.0, interrupted=False, recorded=True)
+    summary = dict(
+        env_id="Hopper-v4",
+        exp_name="ppo",
+        seed=1,
+        std_preset="standard",
+        global_step=100,
+        final_avg_return=5.0,
+        best_return=777.0,
+        ms_active_from_step=None,
+        ms_sample_fraction=0.0,
+        ms_clip_share=0.0,
+        interrupted=False,
+        recorded=True,
+    )
     (records / name / "summary.json").write_text(json.dumps(summary))
     (records / name / "eval.json").write_text(json.dumps(dict(noise="mixed", episodes=1, mean=1.0)))
     (records / name / "progress.csv").write_text("global_step,episodic_return\n100,1.0\n")
@@ -515,8 +658,9 @@ def test_pairing_check_flags_a_pair_that_parts_before_ms_activates(tmp_path):
     write_fake_run(root, "Hopper-v4", "ppo", 5, 5.0, [1.0, 5.0, 2.0], [5.0])  # never active, differs
     write_fake_run(root, "Hopper-v4", "ppo_ms", 5, 5.0, [1.0, 5.0, 2.5], [5.0], ms_active_from_step=None)
     lines = report_of(root, tmp_path / "out")
-    cells = row(lines, "Hopper-v4", "PPO_MS", "## Pairing check: PPO_MS's progress.csv against PPO's of the "
-                                              "same seed")
+    cells = row(
+        lines, "Hopper-v4", "PPO_MS", "## Pairing check: PPO_MS's progress.csv against PPO's of the same seed"
+    )
     assert cells[3] == "2 of 5"
     assert cells[4] == "s1: 2000 (1000), s2: 2000 (2000), s3: 2000 (3000), s4: none (never), s5: 3000 (never)"
     runs, _ = report.load_runs(str(root))
@@ -532,7 +676,8 @@ def test_code_line_names_the_newest_of_several_commits(tmp_path):
     runs = [{"code_sha256": "c0de", "git_commit": c} for c in (old, new, old)]
     assert report.version_lines(runs) == [
         f"Code: ppo_ms.py sha256 c0de (3 runs; HEAD was one of 2 git commits when they finished, "
-        f"the newest {new})."]
+        f"the newest {new})."
+    ]
     runs.append({"code_sha256": "c0de", "git_commit": "not-a-commit"})  # a commit this history lacks
     assert report.version_lines(runs)[0].endswith(f"of 3 git commits when they finished, the newest {new}).")
     unknown = [{"code_sha256": "c0de", "git_commit": c} for c in ("x2", "x1")]  # none known: all listed
@@ -551,12 +696,14 @@ def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
         "episode: 6.0",
         "# Hopper-v4: median over 3 ppo runs (seeds 1-3, 1000 steps) of each run's best training "
         "episode: 20.0",
-        'REFERENCE_BEST_RETURNS = {"HalfCheetah-v4": 6.0, "Hopper-v4": 20.0}']
+        'REFERENCE_BEST_RETURNS = {"HalfCheetah-v4": 6.0, "Hopper-v4": 20.0}',
+    ]
     gappy = tmp_path / "gappy"  # seeds with gaps are listed as they are, not as min-max
     for seed in (2, 4, 5, 10):
         write_fake_run(gappy, "Ant-v4", "ppo", seed, 50.0, [1.0, 50.0], [50.0])
     assert run_report("reference-returns", "--runs", str(gappy)).stdout.startswith(
-        "# Ant-v4: median over 4 ppo runs (seeds 2, 4-5, 10, ")
+        "# Ant-v4: median over 4 ppo runs (seeds 2, 4-5, 10, "
+    )
     empty = run_report("reference-returns", "--runs", str(root), "--exp-name", "ppo_weak")
     assert empty.returncode == 2 and empty.stderr.startswith("error: no finished ppo_weak runs")
 
@@ -566,10 +713,12 @@ def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_study():
     PPO runs, 5 seeds of each paper env at the paper's budget. Code and records cannot drift apart (the table
     holds the records' medians rounded to 0.1, the same on every machine)."""
     import ppo_ms
+
     table = report.reference_returns(report.load_runs(os.path.join(ROOT, "results", "5m", "runs"))[0])
     assert {env: value for env, (value, _, _) in table.items()} == ppo_ms.REFERENCE_BEST_RETURNS
     assert [(sorted(seeds), budgets) for _, seeds, budgets in table.values()] == [
-        (list(range(1, 6)), ["5000000"])] * 4
+        (list(range(1, 6)), ["5000000"])
+    ] * 4
 
 
 # ----------------------------------------------------------------------------- report.py: the declared tests
@@ -591,7 +740,7 @@ def numpy_bootstrap(columns, statistic, size=0.95, reps=4000, seed=1):
 def iqm(columns):
     x = np.sort(np.concatenate(columns))
     cut = len(x) // 4
-    return x[cut:len(x) - cut].mean()
+    return x[cut : len(x) - cut].mean()
 
 
 def cell_interval(cell):
@@ -608,7 +757,7 @@ def test_sign_flip_p_exact_by_hand():
     assert report.sign_flip_p([1.0, -1.0]) == 1.0
     d = np.random.default_rng(5).normal(0.3, 1.0, size=9)
     assert report.sign_flip_p(d) == pytest.approx(sign_flip_by_enumeration(d), abs=1e-12)
-    assert report.sign_flip_p(np.arange(1.0, 17.0)) == 2 / 2 ** 16  # 16 pairs: still exact
+    assert report.sign_flip_p(np.arange(1.0, 17.0)) == 2 / 2**16  # 16 pairs: still exact
 
 
 def test_sign_flip_p_monte_carlo_above_16_pairs_with_its_fixed_seed():
@@ -620,7 +769,7 @@ def test_sign_flip_p_monte_carlo_above_16_pairs_with_its_fixed_seed():
     assert hits == pytest.approx(round(hits), abs=1e-6)
     assert p == pytest.approx(sign_flip_by_enumeration(d), abs=0.006)  # the exact p of 2^17 patterns
     tiny = report.sign_flip_p(np.arange(1.0, 21.0))  # exact: 2 / 2^20; Monte Carlo: never below 1 / (1 + N)
-    assert 1 / (1 + report.PERMUTATIONS) <= tiny < 1e-4 and tiny != 2 / 2 ** 20
+    assert 1 / (1 + report.PERMUTATIONS) <= tiny < 1e-4 and tiny != 2 / 2**20
 
 
 def test_holm_on_given_p_values():
@@ -655,15 +804,21 @@ def test_bootstrap_ci_covers_the_mean_on_both_sides_and_is_stratified():
 
 def test_auc_is_the_mean_training_return_over_every_iteration_that_has_one(tmp_path):
     run = write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 1, 5.0, [1.0], [5.0])
-    (run / "progress.csv").write_text("global_step,episodic_return,std\n1000,,0.6\n2000,10.0,0.6\n3000,,0.6\n"
-                                      "4000,30.0,0.55\n5000,20.0,0.55\n6000,,0.55\n")
+    (run / "progress.csv").write_text(
+        "global_step,episodic_return,std\n1000,,0.6\n2000,10.0,0.6\n3000,,0.6\n"
+        "4000,30.0,0.55\n5000,20.0,0.55\n6000,,0.55\n"
+    )
     runs, _ = report.load_runs(str(tmp_path / "runs"))
     assert runs[0]["auc"] == pytest.approx(20.0)  # (10 + 30 + 20) / 3: the empty rows left out, none else
     assert report.std_steps(runs) == [3000]  # the iteration with std 0.55 starts at step 3000
     assert report.area_under_curve([{"episodic_return": ""}]) is None
     lines = report_of(tmp_path / "runs", tmp_path / "out")
-    auc = row(lines, "Hopper-v4", "PPO", "## Learning curve: area under it (AUC, the mean training return "
-                                         "over the run)")
+    auc = row(
+        lines,
+        "Hopper-v4",
+        "PPO",
+        "## Learning curve: area under it (AUC, the mean training return over the run)",
+    )
     assert auc[6] == "20.0" and auc[7] == "n/a"  # no paper value for the AUC
 
 
@@ -671,12 +826,18 @@ def constructed_study(root):
     """Two envs x 6 seeds of PPO and PPO_MS: in training Hopper's PPO_MS is above its PPO partner in every
     seed, Ant's about even; the noisy test lies far from the training return (PPO's: +1000 on Hopper, +400 on
     Ant)."""
-    ppo = {"Hopper-v4": [1000.0, 1400.0, 800.0, 1200.0, 900.0, 1300.0],
-           "Ant-v4": [200.0, 260.0, 180.0, 240.0, 300.0, 220.0]}
-    gain = {"Hopper-v4": [300.0, 250.0, 450.0, 200.0, 150.0, 380.0],
-            "Ant-v4": [-35.0, 10.0, -8.0, 3.0, -6.0, -2.0]}
-    test_gain = {"Hopper-v4": [500.0, -120.0, 700.0, 310.0, -90.0, 260.0],
-                 "Ant-v4": [-60.0, 30.0, -90.0, -10.0, -80.0, 5.0]}
+    ppo = {
+        "Hopper-v4": [1000.0, 1400.0, 800.0, 1200.0, 900.0, 1300.0],
+        "Ant-v4": [200.0, 260.0, 180.0, 240.0, 300.0, 220.0],
+    }
+    gain = {
+        "Hopper-v4": [300.0, 250.0, 450.0, 200.0, 150.0, 380.0],
+        "Ant-v4": [-35.0, 10.0, -8.0, 3.0, -6.0, -2.0],
+    }
+    test_gain = {
+        "Hopper-v4": [500.0, -120.0, 700.0, 310.0, -90.0, 260.0],
+        "Ant-v4": [-60.0, 30.0, -90.0, -10.0, -80.0, 5.0],
+    }
     offset = {"Hopper-v4": 1000.0, "Ant-v4": 400.0}
     for env in ppo:
         for seed, (x, g, t) in enumerate(zip(ppo[env], gain[env], test_gain[env]), start=1):
@@ -687,12 +848,15 @@ def constructed_study(root):
 
 def test_primary_tests_and_robustness_check_on_a_constructed_study(tmp_path):
     from scipy import stats
+
     ppo, gain, test_gain, offset = constructed_study(tmp_path / "runs")
     lines = report_of(tmp_path / "runs", tmp_path / "out")
     random = report.RANDOM_RETURN
     # d: the difference over PPO's mean minus random, for the score's own PPO mean (the noisy test's for it)
-    d = {"final": [np.array(gain[e]) / (np.mean(ppo[e]) - random[e]) for e in ppo],
-         "test": [np.array(test_gain[e]) / (np.mean(ppo[e]) + offset[e] - random[e]) for e in ppo]}
+    d = {
+        "final": [np.array(gain[e]) / (np.mean(ppo[e]) - random[e]) for e in ppo],
+        "test": [np.array(test_gain[e]) / (np.mean(ppo[e]) + offset[e] - random[e]) for e in ppo],
+    }
     p = {s: sign_flip_by_enumeration(np.concatenate(x)) for s, x in d.items()}
     low, high = sorted(p.values())  # Holm over the two primary tests, by hand
     holm = {s: min(1.0, 2 * low) if v == low else max(min(1.0, 2 * low), high) for s, v in p.items()}
@@ -742,14 +906,18 @@ def test_noisy_test_is_normalised_by_ppos_noisy_test_mean_against_a_numpy_bootst
             fake_group(tmp_path / "runs", env, method, x.tolist(), offset=-level / 2)  # noisy: x - level / 2
             scores[env, method] = x - level / 2
     lines = report_of(tmp_path / "runs", tmp_path / "out")
-    normalised = [(scores[e, "ppo_ms"] - random[e]) / (np.mean(scores[e, "ppo"]) - random[e])
-                  for e in ("HalfCheetah-v4", "Hopper-v4")]
+    normalised = [
+        (scores[e, "ppo_ms"] - random[e]) / (np.mean(scores[e, "ppo"]) - random[e])
+        for e in ("HalfCheetah-v4", "Hopper-v4")
+    ]
     point, low, high = cell_interval(row(lines, "PPO_MS", "HalfCheetah-v4, Hopper-v4", AGGREGATE)[6])
     assert point == pytest.approx(iqm(normalised), abs=0.005)
     assert (low, high) == pytest.approx(numpy_bootstrap(normalised, iqm), abs=0.05)
     assert not (low, high) == pytest.approx(numpy_bootstrap(normalised, iqm, size=0.5), abs=0.05)
-    d = [(scores[e, "ppo_ms"] - scores[e, "ppo"]) / (np.mean(scores[e, "ppo"]) - random[e])
-         for e in ("HalfCheetah-v4", "Hopper-v4")]
+    d = [
+        (scores[e, "ppo_ms"] - scores[e, "ppo"]) / (np.mean(scores[e, "ppo"]) - random[e])
+        for e in ("HalfCheetah-v4", "Hopper-v4")
+    ]
     mean = cell_interval(row(lines, "noisy-test mean", "primary", PRIMARY)[4])[0]
     assert mean == pytest.approx(np.concatenate(d).mean(), abs=0.005)
 
@@ -766,18 +934,25 @@ def test_iqm_and_improvement_cis_against_a_numpy_stratified_bootstrap():
     assert not ci == pytest.approx(numpy_bootstrap(columns, iqm, size=0.5), abs=0.05)
 
     def improvement(c):  # per env, P(X > Y) + P(X = Y) / 2 over all pairs of runs, averaged over the envs
-        return np.mean([np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None]))
-                        for a, b in ((c[0], c[2]), (c[1], c[3]))])
+        return np.mean(
+            [
+                np.mean((a[:, None] > b[None]) + 0.5 * (a[:, None] == b[None]))
+                for a, b in ((c[0], c[2]), (c[1], c[3]))
+            ]
+        )
+
     both = [x[:, 0], x[:, 1], y[:, 0], y[:, 1]]  # x and y resampled independently, env by env
     point, ci = report.improvement(x, y)
     assert point == pytest.approx(improvement(both))
     assert ci == pytest.approx(numpy_bootstrap(both, improvement), abs=0.05)
     assert not ci == pytest.approx(numpy_bootstrap(both, improvement, size=0.5), abs=0.05)
     from rliable import metrics  # report.py's numpy versions of rliable's two metrics
+
     assert report.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
     ties = np.round(x * 2) / 2, np.round(y * 2) / 2
     assert report.probability_of_improvement(*ties) == pytest.approx(
-        metrics.probability_of_improvement(*ties))
+        metrics.probability_of_improvement(*ties)
+    )
     for n in (3, 8, 10, 13):
         assert report.interquartile_mean(x[:n]) == pytest.approx(metrics.aggregate_iqm(x[:n]))
 
@@ -786,31 +961,39 @@ def test_dynamic_threshold_rows_are_unpaired(tmp_path):
     """PPO_MS dynamic against PPO: exact Mann-Whitney per env, and pooled, a permutation of the method labels
     within each env, against the exact permutation distribution written out."""
     from scipy import stats
+
     root = tmp_path / "runs"
-    values = {("Hopper-v4", "ppo"): [1000.0, 1004.0, 992.0, 998.0, 995.0],  # a small gap on a large scale
-              ("Hopper-v4", "ppo_ms_dynamic"): [1010.0, 1015.0, 1008.0, 1012.0, 1020.0],  # all above PPO's
-              ("Ant-v4", "ppo"): [50.0, 70.0, 40.0, 60.0, 55.0],
-              ("Ant-v4", "ppo_ms_dynamic"): [65.0, 45.0, 75.0, 52.0, 58.0]}
+    values = {
+        ("Hopper-v4", "ppo"): [1000.0, 1004.0, 992.0, 998.0, 995.0],  # a small gap on a large scale
+        ("Hopper-v4", "ppo_ms_dynamic"): [1010.0, 1015.0, 1008.0, 1012.0, 1020.0],  # all above PPO's
+        ("Ant-v4", "ppo"): [50.0, 70.0, 40.0, 60.0, 55.0],
+        ("Ant-v4", "ppo_ms_dynamic"): [65.0, 45.0, 75.0, 52.0, 58.0],
+    }
     for (env, method), finals in values.items():
         fake_group(root, env, method, finals, offset=10.0)
     lines = report_of(root, tmp_path / "out")
     assert row(lines, "Hopper-v4", "PPO_MS dynamic", TABLE2)[8] == "not pairs"
-    dynamic = [l for score in ("final_avg_return", "auc", "test_mean") for l in section(lines, PER_ENV.format(
-        "PPO_MS dynamic", "unpaired", report.SCORES[score]))] + section(lines, SECONDARY)
+    dynamic = [
+        line
+        for score in ("final_avg_return", "auc", "test_mean")
+        for line in section(lines, PER_ENV.format("PPO_MS dynamic", "unpaired", report.SCORES[score]))
+    ] + section(lines, SECONDARY)
     assert len(dynamic) > 20
     assert not any("minus PPO of the same seed" in line or "pairs above" in line for line in dynamic)
     # | env | seeds | PPO mean | difference of the means [95% CI] | p | Holm p | P, unpaired [95% CI] |
     hopper, ant = (row(lines, env, "5 vs 5", DYNAMIC_TEST) for env in ("Hopper-v4", "Ant-v4"))
     assert hopper[5] == report.fmt_p(2 / 252)  # of the C(10, 5) = 252 splits, 2 as extreme: all above, below
-    p_ant = stats.mannwhitneyu(values["Ant-v4", "ppo_ms_dynamic"], values["Ant-v4", "ppo"],
-                               method="exact").pvalue
+    p_ant = stats.mannwhitneyu(
+        values["Ant-v4", "ppo_ms_dynamic"], values["Ant-v4", "ppo"], method="exact"
+    ).pvalue
     assert ant[5] == report.fmt_p(p_ant) and hopper[6] == report.fmt_p(2 * 2 / 252)
     gap = np.mean(values["Hopper-v4", "ppo_ms_dynamic"]) - np.mean(values["Hopper-v4", "ppo"])
     assert hopper[4].startswith(f"{gap:+.1f} [") and hopper[7] == "1.00 [1.00, 1.00]"
     # pooled: the mean over envs of the difference of normalised means; exact over all 252 x 252 relabellings
     random = report.RANDOM_RETURN
-    tests = {e: np.array(values[e, "ppo_ms_dynamic"] + values[e, "ppo"]) + 10 for e in ("Ant-v4",
-                                                                                      "Hopper-v4")}
+    tests = {
+        e: np.array(values[e, "ppo_ms_dynamic"] + values[e, "ppo"]) + 10 for e in ("Ant-v4", "Hopper-v4")
+    }
     units = {e: np.mean(values[e, "ppo"]) + 10 - random[e] for e in tests}
     splits = [np.isin(np.arange(10), c) for c in itertools.combinations(range(10), 5)]
     diffs = {e: np.array([(x[s].mean() - x[~s].mean()) / units[e] for s in splits]) for e, x in tests.items()}
@@ -834,28 +1017,58 @@ def factor_study(root, hopper_aucs, walker_aucs):
     bests = {"Hopper-v4": (200.0, 300.0), "BipedalWalker-v3": (-50.0, -80.0)}
     for env, aucs in (("Hopper-v4", hopper_aucs), ("BipedalWalker-v3", walker_aucs)):
         for seed, best in zip((101, 102), bests[env]):
-            write_fake_run(root, env, "ppo", seed, best, [best, best - 60.0, best - 50.0], [best],
-                           ms_threshold=None, ms_active_from_step=None)
+            write_fake_run(
+                root,
+                env,
+                "ppo",
+                seed,
+                best,
+                [best, best - 60.0, best - 50.0],
+                [best],
+                ms_threshold=None,
+                ms_active_from_step=None,
+            )
             for factor, auc in aucs.items():
                 name = "ppo_ms" if factor == 0.8 else f"ppo_ms_f{factor:.2f}"
-                write_fake_run(root, env, name, seed, 100.0 - auc, [auc] * 3, [auc],  # final: not the AUC
-                               ms_threshold=eq_5_1(best, factor),
-                               ms_active_from_step=None if factor == 0.9 else 500)
+                write_fake_run(
+                    root,
+                    env,
+                    name,
+                    seed,
+                    100.0 - auc,
+                    [auc] * 3,
+                    [auc],  # final: not the AUC
+                    ms_threshold=eq_5_1(best, factor),
+                    ms_active_from_step=None if factor == 0.9 else 500,
+                )
 
 
 def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie_to_the_larger(tmp_path):
     root = tmp_path / "runs"
-    factor_study(root, {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
-                 {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0})
+    factor_study(
+        root, {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0}, {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0}
+    )
     runs, _ = report.load_runs(str(root))
     groups = report.groups_of(runs)
     for r in runs:  # the factor comes back from the threshold alone, with a negative best return too
         expected = {"ppo": None, "ppo_ms": 0.8}.get(r["exp_name"], None)
         if r["exp_name"].startswith("ppo_ms_f"):
-            expected = float(r["exp_name"][len("ppo_ms_f"):])
+            expected = float(r["exp_name"][len("ppo_ms_f") :])
         assert report.factor_of(r, groups) == expected, r["name"]
-    pick = [run_report("pick-factor", "--runs", str(root), "--env-id", env, "--expect-seeds", "2",
-                       "--expect-factors", "0.2,0.5,0.8,0.9") for env in ("Hopper-v4", "BipedalWalker-v3")]
+    pick = [
+        run_report(
+            "pick-factor",
+            "--runs",
+            str(root),
+            "--env-id",
+            env,
+            "--expect-seeds",
+            "2",
+            "--expect-factors",
+            "0.2,0.5,0.8,0.9",
+        )
+        for env in ("Hopper-v4", "BipedalWalker-v3")
+    ]
     assert [p.stdout for p in pick] == ["0.80\n", "0.20\n"] and {p.returncode for p in pick} == {0}
     lines = report_of(root, tmp_path / "out")
     table = "## Threshold factor (Fig. 3): each factor's runs and the pick"
@@ -875,18 +1088,39 @@ def test_factor_is_read_back_from_eq_5_1_and_the_pick_is_the_best_mean_auc_a_tie
     two_presets = tmp_path / "two_presets"  # another preset's factor runs stay out of the pick
     shutil.copytree(root, two_presets)
     for seed, best in ((101, 200.0), (102, 300.0)):
-        write_fake_run(two_presets, "Hopper-v4", "ppo", seed, best, [best], [best], preset="greedy",
-                       ms_threshold=None, ms_active_from_step=None)
-        write_fake_run(two_presets, "Hopper-v4", "ppo_ms_f0.30", seed, 0.0, [99.0] * 3, [99.0],
-                       preset="greedy", ms_threshold=eq_5_1(best, 0.3))
+        write_fake_run(
+            two_presets,
+            "Hopper-v4",
+            "ppo",
+            seed,
+            best,
+            [best],
+            [best],
+            preset="greedy",
+            ms_threshold=None,
+            ms_active_from_step=None,
+        )
+        write_fake_run(
+            two_presets,
+            "Hopper-v4",
+            "ppo_ms_f0.30",
+            seed,
+            0.0,
+            [99.0] * 3,
+            [99.0],
+            preset="greedy",
+            ms_threshold=eq_5_1(best, 0.3),
+        )
     assert run_report("pick-factor", "--runs", str(two_presets), "--env-id", "Hopper-v4").stdout == "0.80\n"
     # tuning seeds carry no test; their README block: the factor table
     tuning, parts = report.write_report(runs, str(tmp_path / "t"), primary="none")
     assert [title for title, _, shown in parts if shown] == ["", table[3:]]
     assert any(line.startswith("## Primary") for line in lines)
     assert not any(line.startswith("## Primary") for line in tuning)
-    for flags, words in ((["--expect-seeds", "3"], "fewer than 3 finished runs: 0.20 (2 runs)"),
-                         (["--expect-factors", "0.2 0.6"], "0.60 (0 runs)")):
+    for flags, words in (
+        (["--expect-seeds", "3"], "fewer than 3 finished runs: 0.20 (2 runs)"),
+        (["--expect-factors", "0.2 0.6"], "0.60 (0 runs)"),
+    ):
         refused = run_report("pick-factor", "--runs", str(root), "--env-id", "Hopper-v4", *flags)
         assert refused.returncode == 2 and words in refused.stderr and len(refused.stderr.splitlines()) == 1
 
@@ -899,18 +1133,22 @@ def test_run_all_tuned_from_runs_the_picked_factor_instead_of_plain_ppo_ms(tmp_p
     assert len(runs) == 8 and len(tuned) == 4 and not any("--exp-name ppo_ms " in c for c in runs)
     for c in tuned:
         env = re.search(r"--env-id (\S+)", c).group(1)
-        assert (f"f=$({sys.executable} tools/report.py pick-factor --runs tune --env-id {env} --preset standard "
-                "--expect-seeds 3 --expect-factors 0.00,0.20,0.40,0.60,0.70,0.80,0.90,0.95 2> ") in c
+        assert (
+            f"f=$({sys.executable} tools/report.py pick-factor --runs tune --env-id {env} --preset standard "
+            "--expect-seeds 3 --expect-factors 0.00,0.20,0.40,0.60,0.70,0.80,0.90,0.95 2> "
+        ) in c
         assert c.count("--ms-threshold-factor $f") == 1 and c.count("--ppo-best-return $t") == 1
         assert c.index("pick-factor") < c.index("best-return") < c.index("ppo_ms.py")
     assert r.stdout.splitlines()[-1].endswith("--primary ppo_ms_tuned --expect-seeds 2")
 
 
 def write_early_stopped_test(run_dir, returns):
-    (run_dir / "eval_best.csv").write_text("episode,return,length\n" + "".join(
-        f"{k},{x!r},10\n" for k, x in enumerate(returns)))
-    (run_dir / "eval_best.json").write_text(json.dumps({"noise": "mixed", "episodes": len(returns),
-                                                        "mean": float(np.mean(returns))}))
+    (run_dir / "eval_best.csv").write_text(
+        "episode,return,length\n" + "".join(f"{k},{x!r},10\n" for k, x in enumerate(returns))
+    )
+    (run_dir / "eval_best.json").write_text(
+        json.dumps({"noise": "mixed", "episodes": len(returns), "mean": float(np.mean(returns))})
+    )
 
 
 def test_the_early_stopped_test_is_a_third_primary_holm_over_three(tmp_path):
@@ -919,8 +1157,10 @@ def test_the_early_stopped_test_is_a_third_primary_holm_over_three(tmp_path):
     lines = report_of(root, tmp_path / "plain")
     assert "Holm over the 2 primary tests" in " ".join(section(lines, PRIMARY))
     assert not any("early-stopped" in line for line in lines)
-    best_gain = {"Hopper-v4": [40.0, 90.0, 60.0, 10.0, 70.0, 30.0],
-                 "Ant-v4": [5.0, 20.0, 15.0, 10.0, 25.0, 30.0]}
+    best_gain = {
+        "Hopper-v4": [40.0, 90.0, 60.0, 10.0, 70.0, 30.0],
+        "Ant-v4": [5.0, 20.0, 15.0, 10.0, 25.0, 30.0],
+    }
     early = {}  # the early-stopped agent's test: PPO's + 100; PPO_MS's above PPO's by best_gain
     for env in ppo:
         for seed, x in enumerate(ppo[env], start=1):
@@ -930,17 +1170,22 @@ def test_the_early_stopped_test_is_a_third_primary_holm_over_three(tmp_path):
         write_early_stopped_test(root / f"{env}__{method}__standard__s{seed}", [x - 1.0, x + 1.0])
     lines = report_of(root, tmp_path / "out")
     random = report.RANDOM_RETURN
-    d = {"final": [np.array(gain[e]) / (np.mean(ppo[e]) - random[e]) for e in ppo],
-         "test": [np.array(test_gain[e]) / (np.mean(ppo[e]) + offset[e] - random[e]) for e in ppo],
-         "best": [np.array(best_gain[e]) / (np.mean(ppo[e]) + offset[e] + 100.0 - random[e]) for e in ppo]}
+    d = {
+        "final": [np.array(gain[e]) / (np.mean(ppo[e]) - random[e]) for e in ppo],
+        "test": [np.array(test_gain[e]) / (np.mean(ppo[e]) + offset[e] - random[e]) for e in ppo],
+        "best": [np.array(best_gain[e]) / (np.mean(ppo[e]) + offset[e] + 100.0 - random[e]) for e in ppo],
+    }
     p = {s: sign_flip_by_enumeration(np.concatenate(x)) for s, x in d.items()}
     order = sorted(p, key=p.get)  # Holm over three, by hand
     holm, running = {}, 0.0
     for rank, s in enumerate(order):
         running = holm[s] = max(running, min(1.0, (3 - rank) * p[s]))
     assert "Holm over the 3 primary tests" in " ".join(section(lines, PRIMARY))
-    for score, name in (("final", "final average training return"), ("test", "noisy-test mean"),
-                        ("best", "early-stopped agent's noisy-test mean")):
+    for score, name in (
+        ("final", "final average training return"),
+        ("test", "noisy-test mean"),
+        ("best", "early-stopped agent's noisy-test mean"),
+    ):
         cells = row(lines, name, "primary", PRIMARY)
         assert cells[6] == report.fmt_p(p[score]) and cells[7] == report.fmt_p(holm[score])
     assert p["best"] < 0.05 and holm["best"] != p["best"]
@@ -954,8 +1199,11 @@ def test_the_early_stopped_test_is_a_third_primary_holm_over_three(tmp_path):
 
 
 def test_fig_3_fig_7_and_the_early_stopped_violins_are_drawn(tmp_path):
-    factor_study(tmp_path / "tune", {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
-                 {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0})
+    factor_study(
+        tmp_path / "tune",
+        {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
+        {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0},
+    )
     (tmp_path / "tune_out").mkdir()
     report.draw_figures(report.load_runs(str(tmp_path / "tune"))[0], str(tmp_path / "tune_out"))
     greedy, standard = tmp_path / "greedy", tmp_path / "standard"
@@ -965,8 +1213,11 @@ def test_fig_3_fig_7_and_the_early_stopped_violins_are_drawn(tmp_path):
         write_early_stopped_test(run_dir, [300.0, 310.0])
     fake_group(standard, "Hopper-v4", "ppo", [100.0, 150.0], total_timesteps=1000000, code_sha256="0ther")
     (tmp_path / "greedy_out").mkdir()
-    report.draw_figures(report.load_runs(str(greedy))[0], str(tmp_path / "greedy_out"),
-                        baseline=report.load_runs(str(standard))[0])
+    report.draw_figures(
+        report.load_runs(str(greedy))[0],
+        str(tmp_path / "greedy_out"),
+        baseline=report.load_runs(str(standard))[0],
+    )
     assert (tmp_path / "tune_out" / "sweep.png").stat().st_size > 20000
     assert not (tmp_path / "tune_out" / "violins_best.png").exists()
     for name in ("greedy_vs_standard.png", "violins_best.png", "curves.png"):
@@ -983,8 +1234,14 @@ def test_the_trained_agents_table_lists_the_seeds_whose_folder_holds_agent_pt(tm
     for seed in (1, 2, 4):
         (root / f"Hopper-v4__ppo__standard__s{seed}" / "agent.pt").write_bytes(b"x")
     table = section(report_of(root, tmp_path / "out"), "## The trained agents")
-    assert row(table, "Hopper-v4", "PPO") == ["", "Hopper-v4", "PPO", "1-2, 4",
-                                              f"`{root}/Hopper-v4__ppo__standard__s<seed>/agent.pt`", ""]
+    assert row(table, "Hopper-v4", "PPO") == [
+        "",
+        "Hopper-v4",
+        "PPO",
+        "1-2, 4",
+        f"`{root}/Hopper-v4__ppo__standard__s<seed>/agent.pt`",
+        "",
+    ]
     assert not any(line.startswith("| Hopper-v4 | PPO_MS |") for line in table)
 
 
@@ -1003,28 +1260,42 @@ def test_the_clean_test_is_a_family_of_its_own_normalised_by_ppos_training_retur
             for seed, value in enumerate(clean[env, method], start=1):
                 folder = tmp_path / "runs" / f"{env}__{method}__standard__s{seed}"
                 (folder / "eval_clean.csv").write_text(f"episode,return,length\n0,{float(value)!r},10\n")
-                (folder / "eval_clean.json").write_text(json.dumps({"noise": "none", "episodes": 1,
-                                                                    "mean": float(value)}))
+                (folder / "eval_clean.json").write_text(
+                    json.dumps({"noise": "none", "episodes": 1, "mean": float(value)})
+                )
     runs = report.load_runs(str(tmp_path / "runs"))[0]
     lines = report.write_report(runs, str(tmp_path / "out"), figures=True)[0]
-    finals = {k: np.array([r["final_avg_return"] for r in runs if (r["env_id"], r["exp_name"]) == k])
-              for k in clean}
-    d = np.concatenate([(clean[e, "ppo_ms"] - clean[e, "ppo"]) / (finals[e, "ppo"].mean() - random[e])
-                        for e in ("HalfCheetah-v4", "Hopper-v4")])
+    finals = {
+        k: np.array([r["final_avg_return"] for r in runs if (r["env_id"], r["exp_name"]) == k]) for k in clean
+    }
+    d = np.concatenate(
+        [
+            (clean[e, "ppo_ms"] - clean[e, "ppo"]) / (finals[e, "ppo"].mean() - random[e])
+            for e in ("HalfCheetah-v4", "Hopper-v4")
+        ]
+    )
     cells = row(lines, "clean-test mean", "primary, own family", PRIMARY)
     assert cell_interval(cells[4])[0] == pytest.approx(d.mean(), abs=0.005)
     assert cells[6] == cells[7] == report.fmt_p(report.sign_flip_p(d))  # its own family: p = Holm p
-    train, noisy = (row(lines, report.SCORES[s], "primary", PRIMARY) for s in ("final_avg_return", "test_mean"))
+    train, noisy = (
+        row(lines, report.SCORES[s], "primary", PRIMARY) for s in ("final_avg_return", "test_mean")
+    )
     ps = [float(c[6]) for c in (train, noisy)]
     assert [float(c[7]) for c in (train, noisy)] == pytest.approx(report.holm(ps), abs=1e-4)  # over two
-    assert any(l.startswith("| Wilcoxon signed-rank, d | clean-test mean |") for l in section(lines, ROBUSTNESS))
+    assert any(
+        line.startswith("| Wilcoxon signed-rank, d | clean-test mean |")
+        for line in section(lines, ROBUSTNESS)
+    )
     assert (tmp_path / "out" / "clean_vs_noisy.png").stat().st_size > 10000
     del_clean = tmp_path / "no_clean"
     shutil.copytree(tmp_path / "runs", del_clean)
     for path in del_clean.glob("*/eval_clean.*"):
         path.unlink()
     without = report_of(del_clean, tmp_path / "out2")
-    assert not any("clean" in l for l in without) and not (tmp_path / "out2" / "clean_vs_noisy.png").exists()
+    assert (
+        not any("clean" in line for line in without)
+        and not (tmp_path / "out2" / "clean_vs_noisy.png").exists()
+    )
 
 
 def test_the_readme_summary_block_is_the_summary_of_the_committed_records():
