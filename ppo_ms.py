@@ -28,6 +28,7 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -61,6 +62,8 @@ class Args:
     output_dir: str = "runs"  # folder holding the run folders
     run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
     progress: bool = True  # show a progress bar
+    resume: str | None = None  # a run folder: continue its run from its resume.pt, with its own flags
+    save_every: int = 10  # iterations between resume.pt snapshots (also written at Ctrl-C or SIGTERM)
     env_id: str | None = None  # gymnasium id, Box actions; None: Hopper-v4 (--eval-only: the saved env)
     # --- PPO (CleanRL's defaults where the paper is silent)
     total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (spent in whole rollouts)
@@ -103,6 +106,7 @@ class Args:
     eval_seed: int = 12345  # seed of the test's envs and noise
     eval_only: bool = False  # only test the agent of --checkpoint
     checkpoint: str | None = None  # agent.pt, or its run folder, to test with --eval-only
+    overwrite: bool = False  # replace a run's records, or a test record (eval*.json), that exists already
     save_best: bool = False  # also keep agent_best.pt, the agent at its best 10-episode training return
     capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
     video_episodes: int = 3  # how many of the test's episodes --capture-video records
@@ -188,10 +192,7 @@ def perturb_state(state, rng, noise):
         return state
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
-    if noise == "mixed":
-        use_add = rng.random((len(state), 1)) < 0.5
-    else:
-        use_add = noise == "add"
+    use_add = rng.random((len(state), 1)) < 0.5 if noise == "mixed" else noise == "add"
     return np.where(use_add, added, multiplied)
 
 
@@ -244,10 +245,8 @@ class Agent(nn.Module):
 
     def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None):
         super().__init__()
-        self.obs_dim = obs_dim
-        self.act_dim = act_dim
-        self.low = low
-        self.high = high
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.low, self.high = low, high
         self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
         self.critic = make_mlp(obs_dim, 1, 1.0, tanh_out=False)
         self.actor_mean = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True)
@@ -272,10 +271,7 @@ def numpy_policy(actor, obs_norm):
     scale = (1.0 / torch.sqrt(obs_norm.var + 1e-8)).numpy()
 
     def mean_action(raw_obs):
-        if obs_norm.enabled:
-            x = np.clip((raw_obs - mean) * scale, -10.0, 10.0)
-        else:
-            x = raw_obs
+        x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs
         for w, b in layers:
             x = np.tanh(x @ w + b)
         return x
@@ -368,9 +364,7 @@ class RewardScaler:
 
 def to_env_action(policy_action, low, high):
     """Policy space [-1, 1] (already clipped) to the env's bounds; as is for [-1, 1] bounds."""
-    if low is None:
-        return policy_action
-    return low + (policy_action + 1.0) * 0.5 * (high - low)
+    return policy_action if low is None else low + (policy_action + 1.0) * 0.5 * (high - low)
 
 
 def std_params(args):
@@ -378,11 +372,6 @@ def std_params(args):
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
     preset = STD_PRESETS[args.std_preset]
     return tuple(p if g is None else g for g, p in zip(given, preset))
-
-
-def log_mujoco_warning(message):
-    """MuJoCo's warnings as Python warnings, instead of a MUJOCO_LOG.TXT in the working folder."""
-    warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=2)
 
 
 def spaces_of(env_id):
@@ -410,22 +399,17 @@ def spaces_of(env_id):
 
 # Each float flag must be finite; these flags must also lie in their interval (low, high, closed_low,
 # closed_high): a closed end is allowed, an open one is not
-POSITIVE = (0.0, math.inf, False, False)
-NON_NEGATIVE = (0.0, math.inf, True, False)
+POSITIVE_FLAGS = (
+    "total_timesteps num_envs num_steps num_minibatches update_epochs ms_dataset_size torch_threads "
+    "video_episodes save_every learning_rate clip_coef max_grad_norm target_kl"
+).split()
 INTERVALS = {
     "gamma": (0.0, 1.0, False, True),
     "gae_lambda": (0.0, 1.0, True, True),
     "ms_p": (0.0, 1.0, True, True),
     "ms_threshold_factor": (0.0, 1.0, True, False),
-    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], NON_NEGATIVE),
-    **dict.fromkeys(
-        ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "ms_dataset_size"],
-        POSITIVE,
-    ),
-    **dict.fromkeys(
-        ["torch_threads", "video_episodes", "learning_rate", "clip_coef", "max_grad_norm", "target_kl"],
-        POSITIVE,
-    ),
+    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], (0.0, math.inf, True, False)),
+    **dict.fromkeys(POSITIVE_FLAGS, (0.0, math.inf, False, False)),
 }
 
 
@@ -450,38 +434,35 @@ def check_args(args):
         raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide num_envs * num_steps")
     if args.eval_only and not (args.checkpoint and args.eval_episodes):
         raise UsageError("--eval-only needs --checkpoint PATH/agent.pt and a positive --eval-episodes")
+    if args.resume and args.eval_only:
+        raise UsageError("--resume continues a training run; --eval-only tests an agent: pass one of them")
     if args.checkpoint and not args.eval_only:
         raise UsageError("--checkpoint is read only with --eval-only (training always starts from scratch)")
     if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
 
 
-def ppo_best_return(args):
-    """Eq. 5.1's PPO best and where it came from: --ppo-best-return (a number, or a PPO run's folder or
-    summary.json, its best_return), else the built-in table, else NaN."""
-    given = args.ppo_best_return
-    if given is None:
-        return REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
-    path = os.path.join(given, "summary.json") if os.path.isdir(given) else given
-    try:
-        if os.path.exists(path):
-            return float(json.loads(Path(path).read_text())["best_return"]), path
-        return float(given), "--ppo-best-return"
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise UsageError(
-            f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
-            f"with a best_return ({type(e).__name__})"
-        ) from None
-
-
 def fixed_threshold(args):
-    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode."""
-    factor = args.ms_threshold_factor
+    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode. Eq. 5.1's PPO
+    best: --ppo-best-return (a number, or a PPO run's folder or summary.json), else the built-in table."""
+    factor, given = args.ms_threshold_factor, args.ppo_best_return
     if args.ms_threshold is not None:
         return args.ms_threshold, f"{args.ms_threshold:g} (--ms-threshold)"
     if args.ms_threshold_mode == "dynamic":
         return None, f"dynamic, Eq. 5.1 with factor {factor:g} on this run's best episode so far"
-    best, source = ppo_best_return(args)
+    best, source = REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
+    if given is not None:
+        path = os.path.join(given, "summary.json") if os.path.isdir(given) else given
+        try:
+            if os.path.exists(path):
+                best, source = float(json.loads(Path(path).read_text())["best_return"]), path
+            else:
+                best, source = float(given), "--ppo-best-return"
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise UsageError(
+                f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
+                f"with a best_return ({type(e).__name__})"
+            ) from None
     if not math.isfinite(best):
         raise UsageError(
             f"no finite PPO best return for {args.env_id} from {source}: add --ppo-best-return R or a PPO "
@@ -544,12 +525,10 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
     """Sec. 7: the agent (MS dropped) acts on noisy states; episode k starts from reset(seed + k) and
     is filmed to video_dir when k < video_episodes (detail 12). Returns (returns, lengths)."""
     rng = np.random.default_rng(seed)
-    make_kwargs = {}
-    if video_dir:
-        make_kwargs["render_mode"] = "rgb_array"
-        if env_id.split("-")[0] in TRACKING_CAMERA:
-            make_kwargs["camera_name"] = "track"
-    env = gym.make(env_id, **make_kwargs)
+    render = {"render_mode": "rgb_array"} if video_dir else {}
+    if video_dir and env_id.split("-")[0] in TRACKING_CAMERA:
+        render["camera_name"] = "track"
+    env = gym.make(env_id, **render)
     returns, lengths = [], []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
@@ -648,10 +627,13 @@ def evaluate_checkpoint(args):
             f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on"
         )
     trained_by = trained_code_sha256(ckpt, os.path.dirname(path))
-    if args.run_name:
-        run_dir = os.path.join(args.output_dir, args.run_name)
-    else:
-        run_dir = os.path.dirname(path) or "."
+    # A new run folder by default: a test of a committed agent never replaces its record. The study tooling
+    # writes beside the agent by naming its folder (--output-dir and --run-name)
+    trained_run = os.path.basename(os.path.dirname(os.path.abspath(path)))
+    run_dir = os.path.join(args.output_dir, args.run_name or f"{trained_run}__test__{int(time.time())}")
+    record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")
+    if os.path.exists(record) and not args.overwrite:
+        raise UsageError(f"{record} exists: pass --overwrite to replace it, or test into another folder")
     os.makedirs(run_dir, exist_ok=True)
     torch.set_num_threads(args.torch_threads)
     return run_evaluation(agent, args, env_id, run_dir, trained_by)
@@ -678,6 +660,8 @@ class RunState:
     clipped: int = 0
     clipped_ms: int = 0
     seconds: dict = field(default_factory=lambda: {"rollout": 0.0, "update": 0.0})
+    wall_s: float = 0.0  # the run's time so far, over every process that trained it
+    resumed_at: list = field(default_factory=list)  # the steps it was resumed from
 
 
 @dataclass
@@ -694,28 +678,10 @@ class Rollout:
     last_obs: np.ndarray | None = None  # the state after the last step
 
 
-def end_episodes(run, ended, ms_dataset, args, writer):
-    """Alg. 1 at the end of the episodes of envs `ended`: log each return, keep the episode in Dataset_MS
-    if it reached threshold_MS, and start the env's next episode from zero."""
-    dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
-    for i in ended:
-        run.returns.append(run.ep_return[i])
-        if writer:
-            writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
-            writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
-        if ms_dataset is not None:
-            if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
-                run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
-                ms_dataset.drop_below(run.threshold)
-            # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
-            ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
-        run.ep_return[i] = 0.0
-        run.ep_length[i] = 0
-
-
 def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
     """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (ms None: inactive)."""
     T, N = args.num_steps, len(envs)
+    dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
     noise = torch.randn((T, N, agent.act_dim)).numpy()
     if ms:
@@ -751,11 +717,21 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         r.dones[step] = done
         run.ep_return += reward
         run.ep_length += 1
-        if final_obs:  # episodes ended in this step
-            for i in final_obs:
-                if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
-                    r.truncated_final[(step, i)] = final_obs[i]
-            end_episodes(run, list(final_obs), ms_dataset, args, writer)
+        for i in final_obs:  # the envs whose episode ended in this step
+            if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
+                r.truncated_final[(step, i)] = final_obs[i]
+            run.returns.append(run.ep_return[i])
+            if writer:
+                writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
+                writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
+            if ms_dataset is not None:
+                if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
+                    run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
+                    ms_dataset.drop_below(run.threshold)
+                # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
+                ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
+            run.ep_return[i] = 0.0
+            run.ep_length[i] = 0
         run.global_step += N
     r.last_obs = run.next_obs
     return r
@@ -899,28 +875,146 @@ TAGS = {
     "ms_sample_fraction": "ms/sample_fraction",
     "ms_clip_share": "ms/clip_share",
 }
+COLUMNS = ["global_step", "episodic_return", *TAGS]  # progress.csv's
+RESUME_FORMAT = "ppo_ms resume 1"  # resume.pt's "format": a file without it is not one of ours
+
+
+@dataclass
+class Learner:
+    """What a run trains and draws from, besides the global generators (the agent's)."""
+
+    agent: Agent
+    ms: nn.Sequential | None
+    optimizer: torch.optim.Optimizer
+    ms_dataset: MSDataset | None
+    reward_scaler: RewardScaler | None
+    ms_rng: torch.Generator
+
+    def state(self):
+        """Every weight, moment, statistic and generator: resume.pt's learner (the episodes in progress
+        aside: a resumed run starts new ones)."""
+        scaler = self.reward_scaler
+        return {
+            "agent": self.agent.state_dict(),  # with the observation normaliser
+            "ms": None if self.ms is None else self.ms.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "ms_dataset": None if self.ms_dataset is None else list(self.ms_dataset.episodes),
+            "reward_scaler": None if scaler is None else (scaler.mean, scaler.var, scaler.count),
+            "rng": (random.getstate(), np.random.get_state(), torch.get_rng_state(), self.ms_rng.get_state()),
+        }
+
+    def load_state(self, state):
+        self.agent.load_state_dict(state["agent"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.ms is not None:
+            self.ms.load_state_dict(state["ms"])
+            self.ms_dataset.episodes = deque(state["ms_dataset"])
+            self.ms_dataset.num_pairs = sum(len(states) for _, states, _ in self.ms_dataset.episodes)
+        if self.reward_scaler is not None:
+            self.reward_scaler.mean, self.reward_scaler.var, self.reward_scaler.count = state["reward_scaler"]
+        python_rng, numpy_rng, torch_rng, ms_rng = state["rng"]
+        random.setstate(python_rng)
+        np.random.set_state(numpy_rng)
+        torch.set_rng_state(torch_rng)
+        self.ms_rng.set_state(ms_rng)
+
+
+def make_learner(args, obs_dim, act_dim, low, high):
+    """Seeding, then the agent, MS, their Adam, Dataset_MS and the reward scaler (detail 6)."""
+    # The agent draws from the global generators, everything MS adds from ms_rng
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
+    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high)
+    ms = None
+    params = list(agent.parameters())
+    if args.ms:  # MS: the actor's architecture (Sec. 4), its weights drawn from ms_rng
+        # nn.Linear's constructor draws a default init from the main generator before make_mlp replaces
+        # it; fork_rng puts the main generator back, so PPO and PPO_MS of one seed draw the same numbers
+        with torch.random.fork_rng(devices=[]):
+            ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
+        params += list(ms.parameters())
+    # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
+    ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
+    reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
+    return Learner(agent, ms, optimizer, ms_dataset, reward_scaler, ms_rng)
+
+
+def save_resume(run_dir, iteration, learner, run, args, progress_bytes):
+    """resume.pt after `iteration`: the learner's state, the run's counters and progress.csv's length."""
+    run_state = {k: v for k, v in vars(run).items() if k not in ("next_obs", "ep_return", "ep_length")}
+    state = dict(format=RESUME_FORMAT, args=asdict(args), iteration=iteration, learner=learner.state())
+    state.update(run=run_state, progress_bytes=progress_bytes)
+    atomic_save(partial(torch.save, state), os.path.join(run_dir, "resume.pt"))
+
+
+def read_resume(run_dir):
+    """The resume.pt of a run folder, or a UsageError."""
+    path = os.path.join(run_dir, "resume.pt")
+    if not os.path.isfile(path):
+        raise UsageError(f"{path} does not exist: the run finished, or stopped before its first save")
+    try:  # a pickle: our own file, in the user's own run folder
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state["format"] != RESUME_FORMAT:
+            raise ValueError(state["format"])
+    except Exception as e:  # a truncated or foreign file: torch and pickle raise several types
+        raise UsageError(
+            f"cannot read {path!r}: not a resume file of ppo_ms.py ({type(e).__name__})"
+        ) from None
+    return state
+
+
+def resume_args(args, argv):
+    """--resume: the saved run's flags; beside --resume only --progress and --torch-threads may be given."""
+    free = ("--resume", "--progress", "--no-progress", "--torch-threads")
+    others = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] not in free]
+    if others:
+        raise UsageError(f"--resume goes on with the run's own flags: drop {' '.join(others)}")
+    saved = read_resume(args.resume)["args"]
+    run_dir = os.path.normpath(args.resume)
+    location = {"output_dir": os.path.dirname(run_dir), "run_name": os.path.basename(run_dir)}
+    given = {"progress": args.progress, "torch_threads": args.torch_threads, "resume": args.resume}
+    return Args(**{**saved, **given, **location})
 
 
 def open_run(args):
-    """The run folder, its TensorBoard writer and its progress.csv."""
+    """The run's name and folder; a folder that holds a run is refused unless --resume or --overwrite."""
     env_name = "".join(c if c.isalnum() or c in "._-" else "_" for c in args.env_id)  # module:Env-v0 ids
     run_name = args.run_name or f"{env_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
+    for kept in ("summary.json", "resume.pt"):
+        if not args.resume and not args.overwrite and os.path.exists(os.path.join(run_dir, kept)):
+            raise UsageError(
+                f"{run_dir} holds a run ({kept}): --resume it, --overwrite it or pick a --run-name"
+            )
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(
             f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir"
         ) from None
+    return run_name, run_dir
+
+
+def open_logs(args, run_dir, resumed_step, progress_bytes):
+    """TensorBoard's writer and progress.csv; a resumed run drops the rows and events after its resume.pt."""
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(run_dir)
-    hyperparameters = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + hyperparameters)
-    progress_file = open(os.path.join(run_dir, "progress.csv"), "w", newline="")
-    progress_csv = csv.DictWriter(progress_file, fieldnames=["global_step", "episodic_return", *TAGS])
-    progress_csv.writeheader()
-    return run_name, run_dir, writer, progress_file, progress_csv
+    path = os.path.join(run_dir, "progress.csv")
+    if resumed_step is None:
+        writer = SummaryWriter(run_dir)
+        hyperparameters = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + hyperparameters)
+        progress_file = open(path, "w", newline="")
+        csv.writer(progress_file).writerow(COLUMNS)
+    else:
+        writer = SummaryWriter(run_dir, purge_step=resumed_step + 1)
+        os.truncate(path, progress_bytes)
+        progress_file = open(path, "a", newline="")
+    return writer, progress_file, csv.DictWriter(progress_file, fieldnames=COLUMNS)
 
 
 def log_iteration(writer, progress_file, progress_csv, row):
@@ -931,6 +1025,55 @@ def log_iteration(writer, progress_file, progress_csv, row):
             writer.add_scalar(tag, row[key], row["global_step"])
 
 
+def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
+    """One iteration of Alg. 1: a rollout of the mixture, then the update of agent and MS. Returns its
+    progress.csv row."""
+    tick = time.time()
+    agent, ms, ms_dataset = learner.agent, learner.ms, learner.ms_dataset
+    batch_size = args.num_steps * args.num_envs
+    lr = args.learning_rate
+    if args.anneal_lr:
+        lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+    learner.optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
+    # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
+    std = std_schedule(run.global_step, *std_params(args))
+    # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
+    ms_active = run.ms_trained
+    if ms_active and run.ms_active_from is None:
+        run.ms_active_from = run.global_step
+    acting_ms = ms if ms_active else None
+    # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
+    episodes_before = len(run.returns)
+    rollout = collect_rollout(
+        envs, agent, acting_ms, ms_dataset, learner.reward_scaler, run, std, args, learner.ms_rng, writer
+    )
+    run.seconds["rollout"] += time.time() - tick
+    tick = time.time()
+    # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
+    batch = prepare_batch(agent, acting_ms, rollout, std, args)
+    stats = update(agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng)
+    run.ms_trained = run.ms_trained or stats["ms_trained"]
+    agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
+    run.seconds["update"] += time.time() - tick
+    if ms_active:
+        run.actions_since_active += batch_size
+        run.ms_drawn += stats["ms_drawn"]
+        run.clipped += stats["clipped_agent"] + stats["clipped_ms"]
+        run.clipped_ms += stats["clipped_ms"]
+    returns = run.returns[episodes_before:]
+    return {
+        "global_step": run.global_step,
+        "episodic_return": np.mean(returns) if returns else "",
+        "std": std,
+        "sps": int(run.global_step / sum(run.seconds.values())),
+        "learning_rate": lr,
+        "ms_active": int(ms_active),
+        "ms_threshold": run.threshold,
+        "ms_dataset_pairs": len(ms_dataset or ()),
+        **{k: stats[k] for k in TAGS if k in stats},
+    }
+
+
 def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
     batch_size = args.num_steps * args.num_envs
@@ -939,110 +1082,82 @@ def train(args):
         threshold, threshold_source = fixed_threshold(args)
     else:
         threshold, threshold_source = None, "none, MS is off (--no-ms)"
-    run_name, run_dir, writer, progress_file, progress_csv = open_run(args)
-    print(describe_start(args, num_iterations, batch_size, threshold_source))
-    # Seeding: the agent draws from the global generators, everything MS adds from ms_rng (detail 6)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.torch_threads)
-    ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
-    envs, first_obs = make_envs(args.env_id, args.num_envs, args.seed)
-    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high)
-    ms = None
-    if args.ms:  # MS: the actor's architecture (Sec. 4), its weights drawn from ms_rng
-        # nn.Linear's constructor draws a default init from the main generator before make_mlp replaces
-        # it; fork_rng puts the main generator back, so PPO and PPO_MS of one seed draw the same numbers
-        with torch.random.fork_rng(devices=[]):
-            ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
-    # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
-    params = list(agent.parameters())
-    if ms:
-        params += list(ms.parameters())
-    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
-    ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
-    reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
-    run = RunState(first_obs, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
-    std = std_schedule(0, *std_params(args))
-    start_time = time.time()
+    run_name, run_dir = open_run(args)
+    resumed_step = progress_bytes = None
+    learner = make_learner(args, obs_dim, act_dim, low, high)
+    run = RunState(None, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
+    last_iteration = 0
+    if args.resume:  # everything as resume.pt saved it; the envs start new episodes
+        state = read_resume(run_dir)
+        learner.load_state(state["learner"])
+        vars(run).update(state["run"])
+        last_iteration, progress_bytes = state["iteration"], state["progress_bytes"]
+        resumed_step = run.global_step
+        run.resumed_at.append(resumed_step)
+    print(describe_start(args, num_iterations, batch_size, threshold_source, resumed_step))
+    # Each env's first episode from reset(seed + i); a resumed run starts new ones, seeded by its step too
+    envs, run.next_obs = make_envs(args.env_id, args.num_envs, args.seed + run.global_step)
+    writer, progress_file, progress_csv = open_logs(args, run_dir, resumed_step, progress_bytes)
+    agent, ms = learner.agent, learner.ms
+    start_time = time.time() - run.wall_s
     from tqdm import tqdm
 
     bar = tqdm(total=num_iterations * batch_size, disable=not args.progress, unit="step", dynamic_ncols=True)
+    bar.update(run.global_step)
+    last_std = std_schedule(run.global_step, *std_params(args))
     interrupted = False
-    sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM acts as Ctrl-C does
+    stop = []  # Ctrl-C or SIGTERM: stop once this iteration is done and saved; a second Ctrl-C stops now
+
+    def request_stop(signum, frame):
+        if stop and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    handlers = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        for iteration in range(1, num_iterations + 1):
-            tick = time.time()
-            lr = args.learning_rate
-            if args.anneal_lr:
-                lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
-            optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
-            # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
-            std = std_schedule(run.global_step, *std_params(args))
-            # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
-            ms_active = run.ms_trained
-            if ms_active and run.ms_active_from is None:
-                run.ms_active_from = run.global_step
-            acting_ms = ms if ms_active else None
-            # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
-            episodes_before = len(run.returns)
-            rollout = collect_rollout(
-                envs, agent, acting_ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer
-            )
-            run.seconds["rollout"] += time.time() - tick
-            tick = time.time()
-            # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
-            batch = prepare_batch(agent, acting_ms, rollout, std, args)
-            stats = update(agent, ms, optimizer, batch, ms_dataset, std, args, ms_rng)
-            run.ms_trained = run.ms_trained or stats["ms_trained"]
-            agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
-            run.seconds["update"] += time.time() - tick
-            if ms_active:
-                run.actions_since_active += batch_size
-                run.ms_drawn += stats["ms_drawn"]
-                run.clipped += stats["clipped_agent"] + stats["clipped_ms"]
-                run.clipped_ms += stats["clipped_ms"]
-            returns = run.returns[episodes_before:]
-            sps = int(run.global_step / sum(run.seconds.values()))
-            row = {
-                "global_step": run.global_step,
-                "episodic_return": np.mean(returns) if returns else "",
-                "std": std,
-                "sps": sps,
-                "learning_rate": lr,
-                "ms_active": int(ms_active),
-                "ms_threshold": run.threshold,
-                "ms_dataset_pairs": len(ms_dataset or ()),
-                **{k: stats[k] for k in TAGS if k in stats},
-            }
+        for iteration in range(last_iteration + 1, num_iterations + 1):
+            row = run_iteration(iteration, num_iterations, envs, learner, run, args, writer)
+            last_std = row["std"]
             log_iteration(writer, progress_file, progress_csv, row)
             avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
             if args.save_best and avg_return > run.best_avg_return:
                 run.best_avg_return = avg_return
                 save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args)
+            run.wall_s = time.time() - start_time
+            if stop or iteration % args.save_every == 0:  # the snapshot a --resume continues from
+                save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
+            if stop:
+                interrupted = True
+                break
             bar.update(batch_size)
-            if ms_active:
+            if row["ms_active"]:
                 ms_state = "on"
             else:
                 ms_state = "off" if ms else "none"
-            bar.set_postfix_str(f"SPS {sps} | return {avg_return:.1f} | std {std:g} | MS {ms_state}")
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop here, and still write the agent and the summary
+            bar.set_postfix_str(
+                f"SPS {row['sps']} | return {avg_return:.1f} | std {last_std:g} | MS {ms_state}"
+            )
+    except KeyboardInterrupt:  # a second Ctrl-C: stop at once; resume.pt holds the last snapshot
         interrupted = True
-    finally:  # whatever ends the loop, SIGTERM gets its old handler back
-        signal.signal(signal.SIGTERM, sigterm)
+    finally:  # whatever ends the loop, the caller's handlers come back
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
     bar.close()
     for env in envs:
         env.close()
-    summary = make_summary(args, run, run_name, ms_dataset, time.time() - start_time, interrupted)
+    summary = make_summary(args, run, run_name, learner.ms_dataset, time.time() - start_time, interrupted)
     save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args)
     save_json(summary, os.path.join(run_dir, "summary.json"))
     writer.close()
     progress_file.close()
     if interrupted:
-        print(f"interrupted: saved agent.pt and summary.json in {run_dir}", file=sys.stderr)
-    elif args.eval_episodes:
-        summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir, summary["code_sha256"])
-    print(describe_end(summary, run_dir, std, args))
+        print(f"interrupted: agent.pt, summary.json and resume.pt in {run_dir}", file=sys.stderr)
+    else:
+        if os.path.exists(os.path.join(run_dir, "resume.pt")):  # the run is complete: its records stay small
+            os.remove(os.path.join(run_dir, "resume.pt"))
+        if args.eval_episodes:
+            summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir, summary["code_sha256"])
+    print(describe_end(summary, run_dir, last_std, args))
     return summary
 
 
@@ -1067,13 +1182,14 @@ def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted):
         time_rollout_s=round(run.seconds["rollout"], 3),
         time_update_s=round(run.seconds["update"], 3),
         wall_s=round(wall_s, 2),
+        resumed_at_steps=run.resumed_at,
         interrupted=interrupted,
         **code_version(),
     )
     return summary
 
 
-def describe_start(args, num_iterations, batch_size, source):
+def describe_start(args, num_iterations, batch_size, source, resumed_step=None):
     """The console's first lines: the budget as Alg. 1 spends it, the std schedule, threshold_MS's source."""
     init, rate, freq, floor = std_params(args)
     steps = num_iterations * batch_size
@@ -1085,7 +1201,7 @@ def describe_start(args, num_iterations, batch_size, source):
         f"{args.env_id}, {method}, seed {args.seed}: {num_iterations} iterations x {batch_size} steps "
         f"= {steps:,} env steps{dropped}\n"
         f"std (Table 1, {args.std_preset}): {init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\n"
-        f"MS threshold: {source}"
+        f"MS threshold: {source}" + ("" if resumed_step is None else f"\nresumed from step {resumed_step:,}")
     )
 
 
@@ -1148,7 +1264,10 @@ def parse_args(argv):
 
 
 def main(argv=None):
-    mujoco.set_mju_user_warning(log_mujoco_warning)
+    # MuJoCo's warnings as Python warnings, instead of a MUJOCO_LOG.TXT in the working folder
+    mujoco.set_mju_user_warning(
+        lambda message: warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=1)
+    )
     try:
         args = parse_args(argv)
         if args.capture_video:
@@ -1157,6 +1276,8 @@ def main(argv=None):
         if args.eval_only:
             evaluate_checkpoint(args)
         else:
+            if args.resume:
+                args = resume_args(args, sys.argv[1:] if argv is None else argv)
             args.env_id = args.env_id or "Hopper-v4"
             if train(args)["interrupted"]:
                 sys.exit(130)  # as a shell reports Ctrl-C; the run's files are saved

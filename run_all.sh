@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Re-run the paper's study (Sec. 5-8): PPO first, then PPO_MS with threshold_MS from PPO's best
 # return (Eq. 5.1), every agent noise-tested (Sec. 7), then report.py draws the tables and figures.
-# Settings are environment variables; a run whose summary.json and eval.json exist is skipped.
+# Settings are environment variables; a run whose summary.json and eval.json exist is skipped, and an
+# interrupted one (its resume.pt) goes on where it stopped.
 #   QUICK=1 ./run_all.sh          the whole pipeline on a tiny budget (a few minutes)
 #   DRY_RUN=1 ./run_all.sh        print one command per line, run nothing
 # The full 10-seed study:
@@ -99,8 +100,18 @@ job() {
   fi
   line="test -f $OUT/$name/summary.json"
   if [ "$EVAL_EPISODES" != 0 ]; then line+=" -a -f $OUT/$name/eval.json"; fi
+  # Not finished: an interrupted run (its resume.pt) goes on; a trained run whose test is missing gets its
+  # test; any other folder trains again from step 0
+  local untested="$PY ppo_ms.py --eval-only --checkpoint $OUT/$name --eval-episodes $EVAL_EPISODES"
+  untested+=" --output-dir $OUT --run-name $name $EXTRA >> $OUT/$name.log 2>&1"
+  local todo="if [ -f $OUT/$name/resume.pt ]; then"
+  todo+=" $PY ppo_ms.py --resume $OUT/$name --no-progress >> $OUT/$name.log 2>&1;"
+  if [ "$EVAL_EPISODES" != 0 ]; then
+    todo+=" elif grep -qs '\"interrupted\": false' $OUT/$name/summary.json; then $untested;"
+  fi
+  todo+=" else $threshold$run --overwrite > $OUT/$name.log 2>&1; fi"
   # each line makes OUT itself, so that it also runs alone (a fresh clone, GNU parallel, a cluster node)
-  line="mkdir -p $OUT && { $line || { $threshold$run > $OUT/$name.log 2>&1; }; }"
+  line="mkdir -p $OUT && { $line || { $todo; }; }"
   if [ "$EVAL_BEST" = 1 ]; then  # the early-stopped agent's test, in OUT/<run>/best/, then beside eval.json
     local best="$PY ppo_ms.py --eval-only --checkpoint $OUT/$name/agent_best.pt"
     best+=" --eval-episodes $EVAL_EPISODES --output-dir $OUT/$name --run-name best $EXTRA"
@@ -111,7 +122,7 @@ job() {
   fi
   if [ "$EVAL_CLEAN" = 1 ]; then  # the final agent on clean states, beside eval.json
     local clean="$PY ppo_ms.py --eval-only --checkpoint $OUT/$name --eval-noise none"
-    clean+=" --eval-episodes $EVAL_EPISODES $EXTRA >> $OUT/$name.log 2>&1"
+    clean+=" --eval-episodes $EVAL_EPISODES --output-dir $OUT --run-name $name $EXTRA >> $OUT/$name.log 2>&1"
     line+=" && { test -f $OUT/$name/eval_clean.json || { $clean; }; }"
   fi
   if [ -n "$RECORDS" ]; then

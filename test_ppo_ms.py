@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -551,6 +552,7 @@ CHECKED_INTERVALS = {
             "clip_coef",
             "max_grad_norm",
             "target_kl",
+            "save_every",
         ],
         "(0, inf)",
     ),
@@ -657,9 +659,19 @@ def test_eval_only_writes_both_files(tmp_path, capsys, checkpoint):
     assert stats["mean"] == pytest.approx(returns.mean()) and stats["std"] == pytest.approx(returns.std())
     assert stats["median"] == pytest.approx(np.median(returns))
     assert stats["max"] == returns.max() and stats["min"] == returns.min()
-    # beside the checkpoint when no run name is given
+    # beside the checkpoint when --output-dir and --run-name name its folder (the study tooling's choice)
+    beside = ["--output-dir", str(tmp_path), "--run-name", "run"]
     ppo_ms.main(
-        ["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "2", "--eval-noise", "none"]
+        [
+            "--eval-only",
+            "--checkpoint",
+            str(checkpoint),
+            "--eval-episodes",
+            "2",
+            "--eval-noise",
+            "none",
+            *beside,
+        ]
     )
     clean = json.loads((tmp_path / "run" / "eval_clean.json").read_text())  # the clean test's own files
     assert clean["noise"] == "none" and not (tmp_path / "run" / "eval.json").exists()
@@ -685,7 +697,8 @@ def test_bad_checkpoints(tmp_path, capsys, checkpoint):
 
 
 def test_a_run_folder_as_checkpoint_means_its_agent_pt(capsys, checkpoint):
-    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint.parent), "--eval-episodes", "1"])
+    beside = ["--output-dir", str(checkpoint.parent.parent), "--run-name", checkpoint.parent.name]
+    ppo_ms.main(["--eval-only", "--checkpoint", str(checkpoint.parent), "--eval-episodes", "1", *beside])
     assert json.loads((checkpoint.parent / "eval.json").read_text())["episodes"] == 1
 
 
@@ -815,21 +828,26 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
 
 
 def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monkeypatch):
-    """SIGTERM raises KeyboardInterrupt while train() runs; any other exception gives the caller's
-    handler back."""
+    """While train() runs, SIGTERM and SIGINT go to its own handler (stop after this iteration); any
+    exception gives the caller's handlers back."""
     inside = []
 
     def broken_update(*a):
-        inside.append(signal.getsignal(signal.SIGTERM))
+        inside.append((signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)))
         raise RuntimeError("a bug inside the loop")
 
+    def own(signum, frame):
+        pass
+
     monkeypatch.setattr(ppo_ms, "update", broken_update)
-    own = lambda signum, frame: None  # noqa: E731
     previous = signal.signal(signal.SIGTERM, own)
+    previous_int = signal.getsignal(signal.SIGINT)
     try:
         with pytest.raises(RuntimeError, match="inside the loop"):
             ppo_ms.train(tiny_args(tmp_path, ms=False))
-        assert inside == [signal.default_int_handler] and signal.getsignal(signal.SIGTERM) is own
+        ((term_handler, int_handler),) = inside
+        assert term_handler is int_handler and term_handler.__name__ == "request_stop"
+        assert signal.getsignal(signal.SIGTERM) is own and signal.getsignal(signal.SIGINT) is previous_int
     finally:
         signal.signal(signal.SIGTERM, previous)
 
@@ -1469,6 +1487,10 @@ def test_capture_video_records_the_scored_episode(tmp_path, capsys, monkeypatch,
             "1",
             "--eval-noise",
             "none",
+            "--output-dir",
+            str(tmp_path),
+            "--run-name",
+            "run",
         ]
     )
     out = capsys.readouterr().out
@@ -1648,3 +1670,198 @@ def test_the_act_check_fails_on_every_wrong_agent_file(tmp_path):
     np.testing.assert_allclose(bounded["actions"], 1.8, rtol=1e-5)
     lost = edited(lambda ckpt: ckpt.update(low=None, high=None), tmp_path / "bounded.pt")
     assert act_gap(lost, bounded) > 100 * ACT_ATOL
+
+
+# ----------------------------------------------------------------------------- nothing lost: resume, records
+def stop_after(monkeypatch, iterations):
+    """train() as if SIGTERM came while it logged iteration `iterations`: it stops once it has saved it."""
+    real_log, logged = ppo_ms.log_iteration, []
+
+    def log_then_stop(*a):
+        real_log(*a)
+        logged.append(1)
+        if len(logged) == iterations:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(ppo_ms, "log_iteration", log_then_stop)
+
+
+def equal_states(a, b):
+    """Bit-for-bit equality of nested state: tensors, arrays, numbers and their containers."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(equal_states(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return type(a) is type(b) and len(a) == len(b) and all(map(equal_states, a, b))
+    return type(a) is type(b) and (a == b or (a != a and b != b))  # NaN is NaN here
+
+
+def interrupted_run(tmp_path, monkeypatch, iterations=3, **kw):
+    """A tiny PPO_MS run (MS active from its second iteration) stopped after `iterations`, and what
+    save_resume() was handed at each save: (learner state, run state), deep copies."""
+    saved, real_save = [], ppo_ms.save_resume
+
+    def watched_save(run_dir, iteration, learner, run, args, progress_bytes):
+        saved.append((copy.deepcopy(learner.state()), copy.deepcopy(vars(run))))
+        real_save(run_dir, iteration, learner, run, args, progress_bytes)
+
+    monkeypatch.setattr(ppo_ms, "save_resume", watched_save)
+    stop_after(monkeypatch, iterations)
+    args = tiny_args(tmp_path, ms_threshold=-1e9, total_timesteps=64 * 2 * 8, save_every=2, **kw)
+    summary = ppo_ms.train(args)
+    monkeypatch.undo()
+    return args, summary, saved
+
+
+def test_the_resume_file_holds_the_learner_bit_for_bit(tmp_path, monkeypatch):
+    args, summary, saved = interrupted_run(tmp_path, monkeypatch)
+    assert summary["interrupted"] and summary["ms_active_from_step"] == 128 and summary["global_step"] == 384
+    assert len(saved) == 2  # after iteration 2 (--save-every 2) and after iteration 3 (the stop)
+    state = torch.load(tmp_path / "run" / "resume.pt", weights_only=False)
+    learner_then, run_then = saved[-1]
+    assert state["iteration"] == 3 and state["args"] == dataclasses.asdict(args)
+    assert equal_states(state["learner"], learner_then)
+    assert equal_states(state["run"], {k: v for k, v in run_then.items() if k in state["run"]})
+    assert len(state["learner"]["ms_dataset"]) > 0 and state["learner"]["reward_scaler"] is not None
+    # loaded into a new learner, everything is as it was saved: weights, Adam's moments, the normaliser,
+    # Dataset_MS, the reward scaler and the four generators
+    fresh = ppo_ms.make_learner(args, 11, 3, None, None)
+    fresh.load_state(state["learner"])
+    assert equal_states(fresh.state(), learner_then)
+    assert not equal_states(saved[0][0], learner_then)  # the check tells two iterations apart
+
+
+def test_a_resumed_run_goes_on_with_ms_active_and_every_iteration_once(tmp_path, monkeypatch, capsys):
+    interrupted_run(tmp_path, monkeypatch)
+    ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress"])
+    assert "resumed from step 384" in capsys.readouterr().out
+    rows = load_progress(tmp_path / "run")
+    assert [int(r["global_step"]) for r in rows] == [128 * k for k in range(1, 9)]
+    assert [r["ms_active"] for r in rows] == ["0"] + ["1"] * 7
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["resumed_at_steps"] == [384] and summary["global_step"] == 1024
+    assert not summary["interrupted"] and summary["ms_active_from_step"] == 128
+    assert not (tmp_path / "run" / "resume.pt").exists()  # a finished run's records stay small
+
+
+def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkeypatch, capsys):
+    interrupted_run(tmp_path, monkeypatch)
+    good = (tmp_path / "run" / "resume.pt").read_bytes()
+    (tmp_path / "truncated").mkdir()
+    (tmp_path / "truncated" / "resume.pt").write_bytes(good[: len(good) // 2])
+    (tmp_path / "foreign").mkdir()
+    torch.save({"agent": {}}, tmp_path / "foreign" / "resume.pt")
+    cases = [
+        (["--resume", str(tmp_path / "run"), "--seed", "2"], "drop --seed"),
+        (["--resume", str(tmp_path / "run"), "--no-ms", "--num-steps=32"], "drop --no-ms --num-steps"),
+        (["--resume", str(tmp_path / "truncated")], "not a resume file of ppo_ms.py"),
+        (["--resume", str(tmp_path / "foreign")], "not a resume file of ppo_ms.py"),
+        (["--resume", str(tmp_path / "nowhere")], "does not exist"),
+        (["--resume", str(tmp_path / "run"), "--eval-only", "--checkpoint", "x"], "--resume"),
+        (["--output-dir", str(tmp_path), "--run-name", "run"], "holds a run"),  # never trained over
+    ]
+    for flags, words in cases:
+        with pytest.raises(SystemExit) as exit_info:
+            ppo_ms.main(flags)
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert exit_info.value.code == 2 and last.startswith("error:") and words in last, (flags, last)
+    assert (tmp_path / "run" / "resume.pt").read_bytes() == good  # nothing was touched
+
+
+def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):
+    """SIGKILL (the OOM killer, a lost node): no handler runs; the last resume.pt is what is left."""
+    save_every, iterations, batch = 3, 24, 256
+    flags = [
+        "--total-timesteps",
+        str(iterations * batch),
+        "--num-steps",
+        str(batch),
+        "--num-minibatches",
+        "4",
+    ]
+    flags += ["--update-epochs", "2", "--ms-threshold", "-1e9", "--save-every", str(save_every)]
+    flags += ["--output-dir", str(tmp_path), "--run-name", "killed", "--no-progress", "--eval-episodes", "1"]
+    kill_at = 4 + int.from_bytes(os.urandom(1), "big") % 12  # rows: after iteration 3's save, before the end
+    proc = subprocess.Popen(
+        [sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags],
+        cwd=HERE,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    progress = tmp_path / "killed" / "progress.csv"
+    try:
+        deadline = time.time() + 600
+        while proc.poll() is None and time.time() < deadline:
+            if progress.exists() and len(progress.read_text().splitlines()) - 1 >= kill_at:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it was killed"
+        proc.kill()
+        proc.wait()
+    finally:
+        proc.kill()
+    rows_at_kill = len(load_progress(tmp_path / "killed"))
+    r = run_cli("--resume", str(tmp_path / "killed"), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    rows = load_progress(tmp_path / "killed")
+    assert [int(row["global_step"]) for row in rows] == [batch * k for k in range(1, iterations + 1)]
+    summary = json.loads((tmp_path / "killed" / "summary.json").read_text())
+    (resumed_from,) = summary["resumed_at_steps"]
+    lost = rows_at_kill - resumed_from // batch  # iterations trained again after the kill
+    assert 0 <= lost <= save_every, (kill_at, rows_at_kill, resumed_from)
+    assert summary["global_step"] == iterations * batch and not summary["interrupted"]
+    assert all(row["ms_active"] == "1" for row in rows[resumed_from // batch :])
+    assert not (tmp_path / "killed" / "resume.pt").exists()
+    assert json.loads((tmp_path / "killed" / "eval.json").read_text())["episodes"] == 1
+
+
+def documented_eval_only_commands():
+    """Every `python ppo_ms.py --eval-only ...` the README and the study pages print (as a list of words)."""
+    commands = []
+    for page in [
+        os.path.join(HERE, "README.md"),
+        *glob.glob(os.path.join(HERE, "results", "**", "README.md")),
+    ]:
+        text = open(page).read().replace("\\\n", " ")
+        for found in re.findall(r"python ppo_ms\.py --eval-only[^`\n#]*", text):
+            commands.append(found.split()[2:])
+    return commands
+
+
+def test_no_documented_eval_only_command_replaces_a_record(tmp_path):
+    """Each --eval-only form of the docs, at a committed record in a git copy: git status stays clean."""
+    record = "results/5m/runs/Hopper-v4__ppo__standard__s1"
+    for path in ["ppo_ms.py", ".gitignore", *glob.glob(os.path.join(record, "*"), root_dir=HERE)]:
+        os.makedirs(tmp_path / os.path.dirname(path), exist_ok=True)
+        shutil.copy(os.path.join(HERE, path), tmp_path / path)
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(tmp_path)]
+    subprocess.run([*git, "init", "-q"], check=True)
+    subprocess.run([*git, "add", "-A"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "records"], check=True)
+    commands = documented_eval_only_commands()
+    assert len(commands) >= 4, commands
+    for words in commands:
+        run = []
+        for word in words:  # a user's own run folder is pointed at the committed record: the worst case
+            if word.startswith(("runs/", "results/")) and "<" not in word and "/" in word:
+                word = record if "agent.pt" not in word else record + "/agent.pt"
+            run.append(word.replace("results/5m/runs/<run>", record).replace("runs/<run>", record))
+        run = [w for w in run if w != "--capture-video"]
+        if "--eval-episodes" in run:
+            run[run.index("--eval-episodes") + 1] = "1"
+        else:
+            run += ["--eval-episodes", "1"]
+        r = subprocess.run(
+            [sys.executable, "ppo_ms.py", *run],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+        assert r.returncode in (0, 2), r.stderr
+        status = subprocess.run([*git, "status", "--porcelain"], capture_output=True, text=True).stdout
+        assert status == "", (run, status)

@@ -1138,7 +1138,7 @@ def test_run_all_tuned_from_runs_the_picked_factor_instead_of_plain_ppo_ms(tmp_p
             "--expect-seeds 3 --expect-factors 0.00,0.20,0.40,0.60,0.70,0.80,0.90,0.95 2> "
         ) in c
         assert c.count("--ms-threshold-factor $f") == 1 and c.count("--ppo-best-return $t") == 1
-        assert c.index("pick-factor") < c.index("best-return") < c.index("ppo_ms.py")
+        assert c.index("pick-factor") < c.index("best-return") < c.index("ppo_ms.py --env-id")
     assert r.stdout.splitlines()[-1].endswith("--primary ppo_ms_tuned --expect-seeds 2")
 
 
