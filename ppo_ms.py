@@ -63,7 +63,7 @@ class Args:
     run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
     progress: bool = True  # show a progress bar
     resume: str | None = None  # a run folder: continue its run from its resume.pt, with its own flags
-    save_every: int = 10  # iterations between resume.pt snapshots (also written at Ctrl-C or SIGTERM)
+    save_every: int = 100  # iterations between resume.pt snapshots (also written at Ctrl-C or SIGTERM)
     env_id: str | None = None  # gymnasium id, Box actions; None: Hopper-v4 (--eval-only: the saved env)
     # --- PPO (CleanRL's defaults where the paper is silent)
     total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (spent in whole rollouts)
@@ -603,14 +603,6 @@ def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
     return stats
 
 
-def trained_code_sha256(ckpt, run_dir):
-    """The sha256 of the ppo_ms.py that trained a checkpoint: stamped in it, or in an old run's summary."""
-    summary = Path(run_dir, "summary.json")
-    if ckpt.get("code_sha256") or not summary.is_file():
-        return ckpt.get("code_sha256")
-    return json.loads(summary.read_text()).get("code_sha256")
-
-
 def evaluate_checkpoint(args):
     """--eval-only: test a saved agent (a run folder: its agent.pt), on its env unless --env-id is given."""
     path = args.checkpoint
@@ -626,7 +618,10 @@ def evaluate_checkpoint(args):
             f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
             f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on"
         )
-    trained_by = trained_code_sha256(ckpt, os.path.dirname(path))
+    trained_by = ckpt.get("code_sha256")  # the ppo_ms.py that trained it; older agents: in summary.json
+    summary = Path(os.path.dirname(path), "summary.json")
+    if trained_by is None and summary.is_file():
+        trained_by = json.loads(summary.read_text()).get("code_sha256")
     # A new run folder by default: a test of a committed agent never replaces its record. The study tooling
     # writes beside the agent by naming its folder (--output-dir and --run-name)
     trained_run = os.path.basename(os.path.dirname(os.path.abspath(path)))
@@ -961,9 +956,7 @@ def read_resume(run_dir):
         if state["format"] != RESUME_FORMAT:
             raise ValueError(state["format"])
     except Exception as e:  # a truncated or foreign file: torch and pickle raise several types
-        raise UsageError(
-            f"cannot read {path!r}: not a resume file of ppo_ms.py ({type(e).__name__})"
-        ) from None
+        raise UsageError(f"cannot read {path}: not a resume file of ppo_ms.py ({type(e).__name__})") from None
     return state
 
 
@@ -988,14 +981,12 @@ def open_run(args):
     for kept in ("summary.json", "resume.pt"):
         if not args.resume and not args.overwrite and os.path.exists(os.path.join(run_dir, kept)):
             raise UsageError(
-                f"{run_dir} holds a run ({kept}): --resume it, --overwrite it or pick a --run-name"
+                f"{run_dir} holds a run ({kept}): --resume it, --overwrite or another --run-name"
             )
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
-        raise UsageError(
-            f"cannot create the run folder {run_dir!r} ({e}); pass another --output-dir"
-        ) from None
+        raise UsageError(f"cannot create the run folder {run_dir} ({e}); pass another --output-dir") from None
     return run_name, run_dir
 
 
@@ -1130,13 +1121,7 @@ def train(args):
                 interrupted = True
                 break
             bar.update(batch_size)
-            if row["ms_active"]:
-                ms_state = "on"
-            else:
-                ms_state = "off" if ms else "none"
-            bar.set_postfix_str(
-                f"SPS {row['sps']} | return {avg_return:.1f} | std {last_std:g} | MS {ms_state}"
-            )
+            bar.set_postfix(SPS=row["sps"], ret=f"{avg_return:.1f}", std=last_std, MS=row["ms_active"])
     except KeyboardInterrupt:  # a second Ctrl-C: stop at once; resume.pt holds the last snapshot
         interrupted = True
     finally:  # whatever ends the loop, the caller's handlers come back

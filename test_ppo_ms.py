@@ -1538,8 +1538,8 @@ def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
     assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
 
 
-def test_readme_act_example_runs_as_written(monkeypatch):
-    """As a new user runs it, from the top of a fresh clone: on a committed agent."""
+def test_readme_act_example_runs_as_written(monkeypatch, capsys):
+    """As a new user runs it, from the top of a fresh clone: on a committed agent; it prints what it did."""
     with open(os.path.join(HERE, "README.md")) as f:
         readme = f.read()
     code = readme.split("<!-- act example -->")[1].split("```python")[1].split("```")[0]
@@ -1548,6 +1548,8 @@ def test_readme_act_example_runs_as_written(monkeypatch):
     namespace = {}
     exec(code, namespace)
     assert namespace["steps"] > 100  # a trained Hopper: not a fall at the start
+    printed = f"return {namespace['episode_return']:.1f} in {namespace['steps']} steps"
+    assert capsys.readouterr().out.strip() == printed
 
 
 def test_value_loss_is_half_the_clipped_mse():
@@ -1849,7 +1851,8 @@ def test_no_documented_eval_only_command_replaces_a_record(tmp_path):
         for word in words:  # a user's own run folder is pointed at the committed record: the worst case
             if word.startswith(("runs/", "results/")) and "<" not in word and "/" in word:
                 word = record if "agent.pt" not in word else record + "/agent.pt"
-            run.append(word.replace("results/5m/runs/<run>", record).replace("runs/<run>", record))
+            word = word.replace("results/5m/runs/<run>", record).replace("runs/<run>", record)
+            run.append(word.replace("<run>", os.path.basename(record)))
         run = [w for w in run if w != "--capture-video"]
         if "--eval-episodes" in run:
             run[run.index("--eval-episodes") + 1] = "1"
