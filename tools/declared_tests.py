@@ -14,7 +14,16 @@ import numpy as np
 # Mean episode return of uniform random actions (env.action_space.sample()), 100 episodes, gymnasium 1.4:
 #   python tools/report.py random-return --env-id ENV --episodes 100 --seed 0
 # Ant-v4's random episodes end early (139 steps on average) when the torso leaves the healthy height range.
-RANDOM_RETURN = {"Hopper-v4": 17.67, "HalfCheetah-v4": -282.49, "BipedalWalker-v3": -102.82, "Ant-v4": -46.95}
+# The held-out envs' three were measured before any run of that study (results/heldout/README.md).
+RANDOM_RETURN = {
+    "Hopper-v4": 17.67,
+    "HalfCheetah-v4": -282.49,
+    "BipedalWalker-v3": -102.82,
+    "Ant-v4": -46.95,
+    "Walker2d-v5": 1.77,
+    "Swimmer-v5": 0.80,
+    "LunarLanderContinuous-v3": -212.68,
+}
 # The declared primary tests, Holm over those a study has (the early-stopped agents' test: the greedy
 # study's, from eval_best.json); the AUC's is secondary
 PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")

@@ -703,7 +703,8 @@ def per_env_table(groups, name, preset, score):
 
 def aggregate_table(groups):
     """IQM over envs of normalised scores, per method: on the envs it shares with PPO, the fullest ones."""
-    randoms = ", ".join(f"{e} {v:g}" for e, v in RANDOM_RETURN.items())
+    envs = {env for env, _, _ in groups}
+    randoms = ", ".join(f"{e} {v:g}" for e, v in RANDOM_RETURN.items() if e in envs)
     lines = [
         "Normalised score per env: (x - random) / (PPO mean - random), so PPO's mean over seeds is 1 "
         f"and a uniform random policy 0 ({randoms}); over the envs where the method has the most seeds, "
