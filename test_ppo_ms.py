@@ -1868,3 +1868,23 @@ def test_no_documented_eval_only_command_replaces_a_record(tmp_path):
         assert r.returncode in (0, 2), r.stderr
         status = subprocess.run([*git, "status", "--porcelain"], capture_output=True, text=True).stdout
         assert status == "", (run, status)
+
+
+def test_eval_only_tests_into_a_new_folder_and_replaces_a_record_only_with_overwrite(
+    tmp_path, capsys, checkpoint
+):
+    flags = ["--eval-only", "--checkpoint", str(checkpoint), "--eval-episodes", "1"]
+    ppo_ms.main([*flags, "--output-dir", str(tmp_path / "tests")])
+    (folder,) = os.listdir(tmp_path / "tests")  # named after the trained run, never the checkpoint's own
+    assert folder.startswith("run__test__") and (tmp_path / "tests" / folder / "eval.json").exists()
+    assert sorted(os.listdir(checkpoint.parent)) == ["agent.pt"]
+    beside = [*flags, "--output-dir", str(tmp_path), "--run-name", "run"]
+    ppo_ms.main(beside)
+    record = (checkpoint.parent / "eval.json").read_text()
+    with pytest.raises(SystemExit) as exit_info:
+        ppo_ms.main([*beside, "--eval-seed", "7"])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert exit_info.value.code == 2 and "exists: pass --overwrite" in last
+    assert (checkpoint.parent / "eval.json").read_text() == record
+    ppo_ms.main([*beside, "--eval-seed", "7", "--overwrite"])
+    assert json.loads((checkpoint.parent / "eval.json").read_text())["eval_seed"] == 7
