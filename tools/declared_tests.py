@@ -31,6 +31,15 @@ PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")
 # training return (fixed before its data existed; its own scale would be PPO's clean mean)
 OWN_FAMILY = ("clean_mean",)
 NORMALISED_BY = {"clean_mean": "final_avg_return"}
+# The held-out study's (results/heldout/README.md): the clean test, the final training return and the noisy
+# test in one Holm family, every d divided by PPO's mean final training return minus the random return
+HELDOUT = ("clean_mean", "final_avg_return", "test_mean")
+# A design: (its Holm family of primary tests, {score: the score whose PPO mean divides its d}, the scores
+# tested beside the family, each a family of its own); default: every study before the held-out one
+DESIGNS = {
+    "default": (PRIMARY, NORMALISED_BY, ("auc",) + OWN_FAMILY),
+    "heldout": (HELDOUT, dict.fromkeys(HELDOUT, "final_avg_return"), ()),
+}
 # The declared tests (results/README.md): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS
 # pairs, else PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from
 # default_rng(TEST_SEED)
@@ -192,22 +201,23 @@ def outcome(p_adjusted, mean, name):
     return f"passes: {name} {'higher' if mean > 0 else 'lower'}" if p_adjusted < ALPHA else "does not pass"
 
 
-def primaries(tests):
+def primaries(tests, family=PRIMARY):
     """How many primary tests the study has: Holm's family."""
-    return sum(tests.get(s) is not None for s in PRIMARY)
+    return sum(tests.get(s) is not None for s in family)
 
 
-def pooled_tests(groups, name, preset, scores):
-    """The declared pooled tests of a paired variant against PPO: ({score: {env: d}}, {score: test},
-    {score: Holm-adjusted p})."""
-    strata = {s: pooled_differences(groups, name, preset, s) for s in scores}
+def pooled_tests(groups, name, preset, scores, design="default"):
+    """The declared pooled tests of a paired variant against PPO under a design of DESIGNS: ({score: {env:
+    d}}, {score: test}, {score: Holm-adjusted p})."""
+    family, unit_of, _ = DESIGNS[design]
+    strata = {s: pooled_differences(groups, name, preset, s, unit_score=unit_of.get(s)) for s in scores}
     tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
-    return strata, tests, adjusted(tests)
+    return strata, tests, adjusted(tests, family)
 
 
-def adjusted(tests):
-    """{score: Holm-adjusted p}: over the primary scores together; any other score (the AUC, the clean test)
-    is a family of its own."""
+def adjusted(tests, family=PRIMARY):
+    """{score: Holm-adjusted p}: over the primary scores (family) together; any other score (the AUC, the
+    clean test outside the held-out design) is a family of its own."""
     p = {s: t["p"] if t else None for s, t in tests.items()}
-    primary = dict(zip(PRIMARY, holm([p.get(s) for s in PRIMARY])))
-    return {s: primary[s] if s in PRIMARY else p[s] for s in tests}
+    primary = dict(zip(family, holm([p.get(s) for s in family])))
+    return {s: primary[s] if s in family else p[s] for s in tests}

@@ -1,6 +1,7 @@
 """Tables and figures of the paper's study from run folders (run_all.sh writes them).
 
     python tools/report.py --runs runs --out runs_report [--expect-seeds 10] [--readme PAGE.md] [--no-figures]
+    python tools/report.py --runs results/heldout/runs --out results/heldout --design heldout --expect-seeds 5
     python tools/report.py best-return --runs runs --env-id Hopper-v4
         [--preset standard --exp-name ppo --seed 1]
     python tools/report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
@@ -30,6 +31,7 @@ import textwrap
 import numpy as np
 from declared_tests import (
     ALPHA,
+    DESIGNS,
     EXACT_MAX_PAIRS,
     OWN_FAMILY,
     PERMUTATIONS,
@@ -103,6 +105,9 @@ NAMES = {
 }
 PAPER_METHODS = ("ppo", "ppo_ms")  # the paper's figures; the study's questions get a figure of their own
 UNPAIRED = ("ppo_ms_dynamic",)  # their runs share only the first iteration with PPO's of the seed: not pairs
+# Per design of DESIGNS: the page that declares its tests, the title of its robustness table
+DECLARED_IN = {"default": "results/README.md", "heldout": "results/heldout/README.md"}
+ROBUSTNESS = {"default": "Robustness of the normalisation", "heldout": "Robustness rows, no claim"}
 
 
 def markers(block="results"):
@@ -515,27 +520,42 @@ def pooled_rows(groups, name, preset, tests, holm_p, envs, what, role=lambda sco
     return [pooled_row(s, tests[s], holm_p[s], what, cell, role(s)) for s, cell in cells.items()]
 
 
-def primary_tables(groups, name, preset):
-    """The declared pooled tests of a paired variant against PPO on normalised differences, and the
-    robustness check of the normalisation: (primary table, robustness table)."""
-    strata, tests, holm_p = pooled_tests(groups, name, preset, SCORES)
+def primary_tables(groups, name, preset, design="default"):
+    """The declared pooled tests of a paired variant against PPO on normalised differences under a design
+    of DESIGNS, and the robustness check of the normalisation (the held-out design: its declared robustness
+    rows): (primary table, robustness table)."""
+    family, _, alone = DESIGNS[design]
+    strata, tests, holm_p = pooled_tests(
+        groups, name, preset, [s for s in SCORES if s in family + alone], design
+    )
     if not any(strata.values()):
         return [], []
     what, base = names_of(name, preset)
     envs = ", ".join(sorted(set().union(*strata.values())))
+    default = design == "default"
     lines = [
-        f"{what} minus {base} of the same seed, divided by {base}'s mean minus the random return on the "
-        f"env (d, the normalised score's difference: {base} 1, random 0), pooled over {envs}. p: "
+        f"{what} minus {base} of the same seed, divided by {base}'s mean "
+        + (
+            f"minus the random return on the env (d, the normalised score's difference: {base} 1, random 0)"
+            if default
+            else "final training return minus the random return on the env, the same scale for every "
+            "score (d)"
+        )
+        + f", pooled over {envs}. p: "
         "two-sided sign-flip permutation test of the mean of d (exact over all 2^n sign patterns up to "
         f"{EXACT_MAX_PAIRS} pairs, else {PERMUTATIONS:,} random ones, seed {TEST_SEED}); CI: percentile "
         f"bootstrap, seeds resampled within each env ({TEST_RESAMPLES:,} resamples, seed {TEST_SEED}). "
-        f"Holm over the {primaries(tests)} primary tests; a test passes when its Holm-adjusted p < "
-        f"{ALPHA}. "
-        "The AUC's test is secondary, a family of its own."
+        f"Holm over the {primaries(tests, family)} primary tests; a test passes when its Holm-adjusted p < "
+        f"{ALPHA}"
+        + (
+            ". The AUC's test is secondary, a family of its own."
+            if default
+            else ", in the direction of the sign of its mean."
+        )
         + (
             " The clean test (the agent alone on un-noised states) is a primary test in a family of its "
             "own, its d divided by PPO's mean final training return minus the random return."
-            if tests.get("clean_mean")
+            if default and tests.get("clean_mean")
             else ""
         ),
         "",
@@ -560,9 +580,11 @@ def primary_tables(groups, name, preset):
         strata,
         what,
         role=lambda s: [
-            "primary" if s in PRIMARY else "primary, own family" if s in OWN_FAMILY else "secondary"
+            "primary" if s in family else "primary, own family" if s in OWN_FAMILY else "secondary"
         ],
     )
+    if not default:
+        return lines, robustness_rows(strata, family)
     wilcoxon = {}
     for s in PRIMARY + OWN_FAMILY:
         d = np.concatenate(list(strata[s].values())) if strata[s] else np.zeros(0)
@@ -602,6 +624,34 @@ def primary_tables(groups, name, preset):
                     f"{fmt_p(check_p[s])} | {result} | {same} |"
                 )
     return lines, robust
+
+
+def robustness_rows(strata, family):
+    """The held-out design's robustness rows, no claim (strata: {score: {env: d}}): per primary score each
+    env left out in turn (the mean of d and its sign-flip p over the other envs' pairs), the largest env's
+    share of the sum of d, and the median of d."""
+    lines = [
+        "Read after the primary tests; they carry no claim. Each env left out in turn: the mean of d over "
+        "the other envs' pairs and its two-sided sign-flip p (no correction); the env whose pairs give the "
+        "largest share of the sum of d (above 100%: the other envs' pairs pull the other way); the median "
+        "of d over all pairs.",
+        "",
+        *header("score", "row", "pairs", "value", "p"),
+    ]
+    for s in (s for s in SCORES if s in family and strata[s]):
+        d = np.concatenate(list(strata[s].values()))
+        for env in sorted(strata[s]) if len(strata[s]) > 1 else []:
+            rest = np.concatenate([x for e, x in strata[s].items() if e != env])
+            lines.append(
+                f"| {SCORES[s]} | {env} left out | {len(rest)} | mean of d {rest.mean():+.2f} | "
+                f"{fmt_p(sign_flip_p(rest))} |"
+            )
+        env, share = largest_share(strata[s])
+        lines += [
+            f"| {SCORES[s]} | the largest env's share of the sum of d | {len(d)} | {env} {share:.0%} | |",
+            f"| {SCORES[s]} | median of d | {len(d)} | {np.median(d):+.2f} | |",
+        ]
+    return lines
 
 
 def secondary_table(groups, name, preset):
@@ -1323,8 +1373,9 @@ def budget_line(runs):
     )
 
 
-def sections(runs, unfinished, expect=(), primary="ppo_ms"):
-    """[(title, lines, whether the README's block shows it)] of results.md."""
+def sections(runs, unfinished, expect=(), primary="ppo_ms", design="default"):
+    """[(title, lines, whether the README's block shows it)] of results.md; design: DESIGNS' of the primary
+    tests."""
     groups = groups_of(runs, unfinished)
     seeds = seeds_counter(groups, unfinished, expect)
     intro = version_lines(runs) + [
@@ -1343,8 +1394,8 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
             "of those expected. A PPO_MS run with the fixed threshold equals PPO's of its seed bit for bit "
             "until MS activates (results.md's pairing check tests it): they are analysed as pairs. PPO_MS "
             "dynamic's runs share only their first iteration with PPO's, so they are not pairs and get "
-            'unpaired statistics. The primary tests and the rule for every row: results/README.md, "The '
-            'declared tests"; per-env rows are descriptive.'
+            f"unpaired statistics. The primary tests and the rule for every row: {DECLARED_IN[design]}, "
+            '"The declared tests"; per-env rows are descriptive.'
         ),
     ]
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
@@ -1360,10 +1411,10 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
     for name, preset in variants:
         what, base = names_of(name, preset)
         if name == primary:
-            tests, robust = primary_tables(groups, name, preset)
+            tests, robust = primary_tables(groups, name, preset, design)
             out += [
                 (f"Primary tests: {what} against {base}, paired by seed, pooled over envs", tests, True),
-                (f"Robustness of the normalisation: {what} against {base}", robust, True),
+                (f"{ROBUSTNESS[design]}: {what} against {base}", robust, True),
             ]
         elif name in UNPAIRED:
             out.append(
@@ -1435,11 +1486,13 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms"):
     return [part for part in out if part[1]]
 
 
-def write_report(runs, out_dir, unfinished=(), expect=(), figures=True, primary="ppo_ms", baseline=()):
+def write_report(
+    runs, out_dir, unfinished=(), expect=(), figures=True, primary="ppo_ms", baseline=(), design="default"
+):
     """results.md (and, with figures, the figures) into out_dir; returns results.md's lines and its
     sections."""
     os.makedirs(out_dir, exist_ok=True)
-    parts = sections(runs, list(unfinished), expect, primary)
+    parts = sections(runs, list(unfinished), expect, primary, design)
     if figures:
         draw_figures(runs, out_dir, primary, baseline)
     lines = ["# Results", ""]
@@ -1560,12 +1613,13 @@ def reference_command(argv):
     return "REFERENCE_BEST_RETURNS = {" + ", ".join(f'"{env}": {v[0]}' for env, v in table.items()) + "}"
 
 
-# The front page's table: every study's declared primary tests, (study, records, variant, preset, page)
+# The front page's table: every study's declared primary tests, (study, records, variant, preset, page,
+# design of DESIGNS)
 STUDIES = [
-    ("1M", "results/1m/runs", "ppo_ms", "standard", "results/1m/README.md"),
-    ("5M", "results/5m/runs", "ppo_ms", "standard", "results/5m/README.md"),
-    ("factor", "results/factor/runs/test", "ppo_ms_tuned", "standard", "results/factor/README.md"),
-    ("greedy", "results/greedy/runs", "ppo_ms", "greedy", "results/greedy/README.md"),
+    ("1M", "results/1m/runs", "ppo_ms", "standard", "results/1m/README.md", "default"),
+    ("5M", "results/5m/runs", "ppo_ms", "standard", "results/5m/README.md", "default"),
+    ("factor", "results/factor/runs/test", "ppo_ms_tuned", "standard", "results/factor/README.md", "default"),
+    ("greedy", "results/greedy/runs", "ppo_ms", "greedy", "results/greedy/README.md", "default"),
 ]
 AFTER_READING = ("1M",)  # the rule came after these records had been read: the outcome is exploratory
 CLAIMS = {
@@ -1587,8 +1641,9 @@ def study_tests(groups_by_study):
     """[(study, page, score, pooled differences {env: d}, test, Holm p within the study)] of every study's
     declared primary tests."""
     rows = []
-    for study, _, name, preset, page in STUDIES:
-        strata, tests, holm_p = pooled_tests(groups_by_study[study], name, preset, PRIMARY + OWN_FAMILY)
+    for study, _, name, preset, page, design in STUDIES:
+        scores = tuple(dict.fromkeys(DESIGNS[design][0] + OWN_FAMILY))  # the held-out's family holds both
+        strata, tests, holm_p = pooled_tests(groups_by_study[study], name, preset, scores, design)
         rows += [(study, page, s, strata[s], tests[s], holm_p[s]) for s in strata if tests[s]]
     return rows
 
@@ -1645,7 +1700,7 @@ def summary_lines(root=ROOT):
         "",
         *header("study", "test", "mean of d [95% CI]", "p", "the largest env's share of the sum of d"),
     ]
-    for study, _, name, preset, page in STUDIES[:2]:
+    for study, _, name, preset, page, _ in STUDIES[:2]:
         groups = groups_by_study[study]
         strata = pooled_differences(groups, name, preset, "test_mean", unit_score="final_avg_return")
         t, (env, share) = pooled_test(strata), largest_share(strata)
@@ -1751,10 +1806,11 @@ def report(
     primary="ppo_ms",
     block="results",
     baseline=None,
+    design="default",
 ):
     """One study's report: the runs folder's results.md (and figures) into out_dir, and with readme, the
     README's block between the markers named block. primary: the exp name whose pairs with PPO make the
-    primary tests."""
+    primary tests; design: their design (DESIGNS: the Holm family and each score's scale)."""
     runs, unfinished = load_runs(runs_dir)
     versions = code_versions(runs)
     if len(versions) > 1 and not allow_mixed_versions:
@@ -1768,7 +1824,7 @@ def report(
         print(f"report.py: unfinished run {name} ({why}), log: {log}", file=sys.stderr)
     print("\n".join(version_lines(runs)))
     baseline = load_runs(baseline)[0] if baseline else ()
-    lines, parts = write_report(runs, out_dir, unfinished, expect, figures, primary, baseline)
+    lines, parts = write_report(runs, out_dir, unfinished, expect, figures, primary, baseline, design)
     if readme:
         results_md = os.path.relpath(
             os.path.join(out_dir, "results.md"), os.path.dirname(os.path.abspath(readme))
@@ -1810,6 +1866,15 @@ def report_command(argv):
         metavar="RUNS",
         help="another study's runs: Fig. 7 draws their standard PPO beside this one's",
     )
+    parser.add_argument(
+        "--design",
+        default="default",
+        choices=DESIGNS,
+        help="the primary tests' design: default (every study before the held-out one: Holm over the "
+        "training return, the noisy and the early-stopped test, each d on its own score's scale), heldout "
+        "(results/heldout/README.md: the clean test, the training return and the noisy test in one Holm "
+        "family, every d on the training return's scale, and its robustness rows)",
+    )
     parser.add_argument("--no-figures", action="store_true", help="write results.md only")
     parser.add_argument(
         "--readme-block",
@@ -1830,6 +1895,7 @@ def report_command(argv):
         a.primary,
         a.readme_block,
         a.baseline,
+        a.design,
     )
 
 

@@ -1,6 +1,7 @@
 """Tests of report.py and run_all.sh on fake run folders (and one tiny real study, QUICK=1)."""
 
 import contextlib
+import hashlib
 import io
 import itertools
 import json
@@ -106,9 +107,9 @@ def fake_group(root, env_id, exp_name, finals, offset=0.0, **kw):
         )
 
 
-def report_of(root, out, expect=(), figures=False):
+def report_of(root, out, expect=(), figures=False, **kw):
     runs, unfinished = report.load_runs(str(root))
-    return report.write_report(runs, str(out), unfinished, expect, figures=figures)[0]
+    return report.write_report(runs, str(out), unfinished, expect, figures=figures, **kw)[0]
 
 
 def section(lines, title):
@@ -1142,12 +1143,14 @@ def test_run_all_tuned_from_runs_the_picked_factor_instead_of_plain_ppo_ms(tmp_p
     assert r.stdout.splitlines()[-1].endswith("--primary ppo_ms_tuned --expect-seeds 2")
 
 
-def write_early_stopped_test(run_dir, returns):
-    (run_dir / "eval_best.csv").write_text(
+def write_early_stopped_test(run_dir, returns, stem="eval_best", noise="mixed"):
+    """A test's records beside a run (the early-stopped agent's; stem eval_clean, noise none: the clean
+    test): <stem>.csv, every episode's return, and <stem>.json."""
+    (run_dir / f"{stem}.csv").write_text(
         "episode,return,length\n" + "".join(f"{k},{x!r},10\n" for k, x in enumerate(returns))
     )
-    (run_dir / "eval_best.json").write_text(
-        json.dumps({"noise": "mixed", "episodes": len(returns), "mean": float(np.mean(returns))})
+    (run_dir / f"{stem}.json").write_text(
+        json.dumps({"noise": noise, "episodes": len(returns), "mean": float(np.mean(returns))})
     )
 
 
@@ -1305,3 +1308,253 @@ def test_the_readme_summary_block_is_the_summary_of_the_committed_records():
     block = text.split("<!-- summary:begin -->\n")[1].split("<!-- summary:end -->")[0]
     assert block.splitlines() == report.summary_lines()
     assert block.count("| [") >= 9  # every study's primary tests
+
+
+# ----------------------------------------------------------------------------- the held-out study's design
+HELDOUT_ENVS = ("LunarLanderContinuous-v3", "Swimmer-v5", "Walker2d-v5")
+HELDOUT_PRIMARY = "## Primary tests: PPO_MS against PPO, paired by seed, pooled over envs"
+HELDOUT_ROBUST = "## Robustness rows, no claim: PPO_MS against PPO"
+
+
+def heldout_study(root):
+    """3 envs x 5 seeds of PPO and PPO_MS with a training-return scale (PPO's mean minus random) of 1000 on
+    Walker2d, 40 on Swimmer and 300 on LunarLander: {score: {env: d by hand}}. PPO's noisy-test means lie
+    far from its training returns (its own noisy-test scale would be 1300, 5 and 100), and so do its
+    clean-test means."""
+    ppo = {
+        "Walker2d-v5": [991.77, 1011.77, 1001.77, 996.77, 1006.77],
+        "Swimmer-v5": [38.8, 42.8, 40.8, 39.8, 41.8],
+        "LunarLanderContinuous-v3": [77.32, 97.32, 87.32, 82.32, 92.32],
+    }
+    scale = {"Walker2d-v5": 1000.0, "Swimmer-v5": 40.0, "LunarLanderContinuous-v3": 300.0}
+    noisy = {  # PPO's noisy-test means
+        "Walker2d-v5": [x + 300.0 for x in ppo["Walker2d-v5"]],
+        "Swimmer-v5": [5.8, 5.3, 6.3, 5.8, 5.8],
+        "LunarLanderContinuous-v3": [x - 200.0 for x in ppo["LunarLanderContinuous-v3"]],
+    }
+    gain = {  # PPO_MS minus PPO of the same seed, in the env's units
+        "final_avg_return": {
+            "Walker2d-v5": [100.0, -50.0, 200.0, 150.0, 50.0],
+            "Swimmer-v5": [20.0, 10.0, 40.0, -10.0, 30.0],
+            "LunarLanderContinuous-v3": [-30.0, 15.0, -15.0, 30.0, -66.0],
+        },
+        "test_mean": {
+            "Walker2d-v5": [-150.0, 80.0, 40.0, -60.0, 20.0],
+            "Swimmer-v5": [4.0, 2.0, 6.0, -1.0, 3.0],
+            "LunarLanderContinuous-v3": [30.0, -45.0, 15.0, -9.0, 60.0],
+        },
+        "clean_mean": {
+            "Walker2d-v5": [120.0, 90.0, 300.0, 60.0, -30.0],
+            "Swimmer-v5": [8.0, 12.0, 4.0, 16.0, 6.0],
+            "LunarLanderContinuous-v3": [45.0, 30.0, -15.0, 60.0, 90.0],
+        },
+    }
+    for env in ppo:
+        for k, (x, t) in enumerate(zip(ppo[env], noisy[env])):
+            g = {s: gain[s][env][k] for s in gain}
+            c = 2 * x + 100.0  # PPO's clean-test mean
+            for method, (final, test, clean) in (
+                ("ppo", (x, t, c)),
+                ("ppo_ms", (x + g["final_avg_return"], t + g["test_mean"], c + g["clean_mean"])),
+            ):
+                folder = write_fake_run(root, env, method, k + 1, final, [1.0, final, 2.0], [test])
+                write_early_stopped_test(folder, [clean], "eval_clean", "none")
+    return {s: {e: np.array(gain[s][e]) / scale[e] for e in ppo} for s in gain}, gain, noisy
+
+
+def test_heldout_design_d_on_one_scale_and_one_holm_family_of_three(tmp_path):
+    """--design heldout: d by hand, every score's (the noisy and the clean test's too) divided by PPO's mean
+    final training return minus random; the exact sign-flip p of 2^15 patterns; the percentile CI over
+    seeds within envs; Holm over exactly the three tests; the direction of the mean; no AUC row."""
+    family = report.DESIGNS["heldout"][0]
+    assert family == ("clean_mean", "final_avg_return", "test_mean")
+    d, gain, noisy = heldout_study(tmp_path / "runs")
+    groups = report.groups_of(report.load_runs(str(tmp_path / "runs"))[0])
+    strata, tests, _ = report.pooled_tests(groups, "ppo_ms", "standard", family, "heldout")
+    for s in family:
+        assert sorted(strata[s]) == list(HELDOUT_ENVS)
+        for env in HELDOUT_ENVS:
+            assert strata[s][env] == pytest.approx(d[s][env], rel=1e-9)
+    # the one-scale rule: Swimmer's noisy-test difference over 40 (training), not over 5 (its noisy test's)
+    assert strata["test_mean"]["Swimmer-v5"] == pytest.approx(np.array([0.1, 0.05, 0.15, -0.025, 0.075]))
+    own = report.pooled_tests(groups, "ppo_ms", "standard", family)[0]  # the default design: its own scale
+    assert own["test_mean"]["Swimmer-v5"] == pytest.approx(np.array(gain["test_mean"]["Swimmer-v5"]) / 5.0)
+    assert own["test_mean"]["Walker2d-v5"] == pytest.approx(np.array(gain["test_mean"]["Walker2d-v5"]) / 1300)
+    assert own["clean_mean"]["Swimmer-v5"] == pytest.approx(d["clean_mean"]["Swimmer-v5"])  # as in 5M
+    lines = report_of(tmp_path / "runs", tmp_path / "out", design="heldout")
+    table = section(lines, HELDOUT_PRIMARY)
+    pooled = {s: np.concatenate([d[s][e] for e in HELDOUT_ENVS]) for s in family}
+    p = {s: sign_flip_by_enumeration(x) for s, x in pooled.items()}  # all 2^15 patterns, written out
+    order = sorted(p, key=p.get)  # Holm over the three, by hand
+    holm, running = {}, 0.0
+    for rank, s in enumerate(order):
+        running = holm[s] = max(running, min(1.0, (3 - rank) * p[s]))
+    assert (
+        holm["clean_mean"] == 3 * p["clean_mean"] and p["final_avg_return"] < 0.1 < holm["final_avg_return"]
+    )
+    for s in family:
+        cells = row(table, report.SCORES[s], "primary")
+        mean, low, high = cell_interval(cells[4])
+        assert cells[3] == "15" and mean == pytest.approx(pooled[s].mean(), abs=0.005)
+        expected = numpy_bootstrap([d[s][e] for e in HELDOUT_ENVS], lambda c: np.concatenate(c).mean())
+        assert (low, high) == pytest.approx(expected, abs=0.02)
+        assert cells[5] == f"{np.sum(pooled[s] > 0)} of 15"
+        assert (cells[6], cells[7]) == (report.fmt_p(p[s]), report.fmt_p(holm[s]))
+        assert cells[8] == ("passes: PPO_MS higher" if holm[s] < 0.05 else "does not pass")
+    assert row(table, "clean-test mean", "primary")[8] == "passes: PPO_MS higher"
+    assert [line.split(" | ")[0] for line in table if line.startswith("| ")][1:] == [
+        "| final average training return",
+        "| noisy-test mean",
+        "| clean-test mean",
+    ]  # the three tests, no AUC row, no family of its own
+    text = " ".join(table)
+    assert "Holm over the 3 primary tests" in text and "the same scale for every score" in text
+    assert any('rule for every row: results/heldout/README.md, "The declared tests"' in x for x in lines)
+    assert "## Robustness of the normalisation: PPO_MS against PPO" not in lines
+    walker = row(lines, "Walker2d-v5", "5", PER_ENV.format("PPO_MS", "paired by seed", "noisy-test mean"))
+    assert walker[3] == f"{np.mean(noisy['Walker2d-v5']):.1f}" and walker[5] == "3 of 5"  # the env's units
+    assert walker[4].startswith(f"{np.mean(gain['test_mean']['Walker2d-v5']):+.1f} [")
+    clean = PER_ENV.format("PPO_MS", "paired by seed", "clean-test mean")
+    assert row(lines, "Swimmer-v5", "5", clean)[5] == "5 of 5"
+
+
+def test_sign_flip_p_exact_over_2_to_the_15_patterns():
+    """15 pairs, 1, 2, 4, ..., 2^14: every sign pattern has its own sum, so the patterns at least as far from
+    0 as the observed one can be counted by hand."""
+    d = 2.0 ** np.arange(15)
+    assert report.sign_flip_p(d) == 2 / 2**15  # all + and all -
+    assert report.sign_flip_p(-d) == 2 / 2**15
+    d[0] = -1.0  # sum S - 2 (S = 2^15 - 1): the patterns whose minus signs sit on sizes summing to 1 or less
+    assert report.sign_flip_p(d) == 4 / 2**15
+    d[0], d[1] = 1.0, -2.0  # S - 4: minus signs on sizes summing to 2 or less (none, the 1, the 2), mirrored
+    assert report.sign_flip_p(d) == 6 / 2**15
+    d = np.concatenate([[0.0], 2.0 ** np.arange(14)])  # a zero: its flip ties with the observed mean
+    assert report.sign_flip_p(d) == 4 / 2**15
+    assert report.sign_flip_p(np.ones(15)) == 2 / 2**15
+
+
+def test_holm_over_the_three_heldout_tests_and_nothing_else():
+    """The held-out family: the clean test, the training return and the noisy test under one Holm; a score
+    outside it keeps its own p. The default design: the clean test its own family, Holm over the others."""
+    tests = {s: {"p": p} for s, p in (("clean_mean", 0.01), ("final_avg_return", 0.04), ("test_mean", 0.03))}
+    tests["auc"] = {"p": 0.02}
+    family = report.DESIGNS["heldout"][0]
+    assert report.adjusted(tests, family) == pytest.approx(
+        {"clean_mean": 0.03, "final_avg_return": 0.06, "test_mean": 0.06, "auc": 0.02}
+    )  # 0.01 x 3, max(0.03 x 2, 0.04 x 1), the AUC not in the family
+    assert report.adjusted(tests) == pytest.approx(
+        {"clean_mean": 0.01, "final_avg_return": 0.06, "test_mean": 0.06, "auc": 0.02}
+    )  # default: Holm over the two primary tests it has
+    assert report.primaries(tests, family) == 3 and report.primaries(tests) == 2
+    assert report.outcome(0.03, -0.2, "PPO_MS") == "passes: PPO_MS lower"  # the direction of the mean
+
+
+def test_heldout_robustness_rows_leave_each_env_out(tmp_path):
+    """Each env left out in turn: the mean of d and the exact sign-flip p over the other 10 pairs; the largest
+    env's share of the sum of d; the median of d."""
+    d, _, _ = heldout_study(tmp_path / "runs")
+    lines = section(report_of(tmp_path / "runs", tmp_path / "out", design="heldout"), HELDOUT_ROBUST)
+    rows = [line for line in lines if line.startswith("| ")][1:]
+    assert len(rows) == 3 * (3 + 2)  # per score: 3 envs left out, the share, the median
+    for s in ("clean_mean", "final_avg_return", "test_mean"):
+        for env in HELDOUT_ENVS:
+            rest = np.concatenate([d[s][e] for e in HELDOUT_ENVS if e != env])
+            cells = row(lines, report.SCORES[s], f"{env} left out")
+            assert cells[3] == "10" and cells[4].startswith("mean of d ")
+            assert float(cells[4].split()[-1]) == pytest.approx(rest.mean(), abs=0.0051)
+            assert cells[5] == report.fmt_p(sign_flip_by_enumeration(rest))
+        sums = {e: d[s][e].sum() for e in HELDOUT_ENVS}
+        top = max(sums, key=lambda e: abs(sums[e]))
+        share = row(lines, report.SCORES[s], "the largest env's share of the sum of d")
+        assert share[3:5] == ["15", f"{top} {sums[top] / sum(sums.values()):.0%}"]
+        median = row(lines, report.SCORES[s], "median of d")
+        assert float(median[4]) == pytest.approx(np.median(np.concatenate(list(d[s].values()))), abs=0.0051)
+    # by hand: the training return's d sum to 0.45 (Walker2d), 2.25 (Swimmer) and -0.22 (LunarLander), so
+    # Swimmer gives 2.25 / 2.48 of the sum; without it, the mean of the 10 others is 0.23 / 10
+    assert row(lines, "final average training return", "the largest env's share of the sum of d")[4] == (
+        "Swimmer-v5 91%"
+    )
+    assert row(lines, "final average training return", "Swimmer-v5 left out")[4] == "mean of d +0.02"
+
+
+def test_heldout_report_from_the_command_line_with_its_figures(tmp_path):
+    """The command a later engineer runs: results.md with the primary tests, the robustness rows and the
+    per-env rows, every group 5 of 5 seeds, and the figures (training curves, clean against noisy test)."""
+    heldout_study(tmp_path / "runs")
+    r = run_report(
+        "--runs",
+        str(tmp_path / "runs"),
+        "--out",
+        str(tmp_path / "out"),
+        "--design",
+        "heldout",
+        "--expect-seeds",
+        "5",
+    )
+    assert r.returncode == 0, r.stderr
+    lines = (tmp_path / "out" / "results.md").read_text().splitlines()
+    for title in (
+        HELDOUT_PRIMARY,
+        HELDOUT_ROBUST,
+        PER_ENV.format("PPO_MS", "paired by seed", "clean-test mean"),
+    ):
+        assert title in lines
+    assert row(lines, "Swimmer-v5", "PPO_MS", TABLE2)[3] == "5 of 5"
+    for name in ("curves.png", "clean_vs_noisy.png", "violins.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 10000
+    assert run_report("--runs", str(tmp_path / "runs"), "--design", "other").returncode == 2
+
+
+def existing_fake_study(root):
+    """A study of the default design with every kind of primary row: constructed_study's two envs, their
+    clean and early-stopped tests, and PPO_MS dynamic's (unpaired) runs on Hopper."""
+    ppo, _, _, _ = constructed_study(root)
+    fake_group(root, "Hopper-v4", "ppo_ms_dynamic", [x + 100.0 for x in ppo["Hopper-v4"]], offset=900.0)
+    for k, folder in enumerate(sorted(root.iterdir())):
+        final = json.loads((folder / "summary.json").read_text())["final_avg_return"]
+        write_early_stopped_test(folder, [2 * final + 7.0 * k], "eval_clean", "none")
+        write_early_stopped_test(folder, [final + 50.0 + 3.0 * k, final + 60.0])
+
+
+# sha256 of existing_fake_study's results.md (no figures) as report.py wrote it before the held-out design
+DEFAULT_RESULTS_MD = "d3120b6e3576d03fa23a9d83db05b5bf48891ddcdf95182af2b841c2fa0c7170"
+
+
+def test_the_default_design_writes_the_results_md_it_wrote_before_the_heldout_design(tmp_path):
+    existing_fake_study(tmp_path / "runs")
+    lines = report_of(tmp_path / "runs", tmp_path / "out")
+    text = (tmp_path / "out" / "results.md").read_bytes()
+    assert hashlib.sha256(text).hexdigest() == DEFAULT_RESULTS_MD
+    assert report_of(tmp_path / "runs", tmp_path / "explicit", design="default") == lines
+    assert (tmp_path / "explicit" / "results.md").read_bytes() == text
+    assert "## Robustness of the normalisation: PPO_MS against PPO" in lines
+
+
+def test_the_front_page_reads_a_heldout_study_with_its_design(tmp_path, monkeypatch):
+    """study_tests: a study marked heldout in STUDIES gets the held-out family (three rows, Holm over three,
+    one scale); the default studies keep theirs."""
+    d, _, _ = heldout_study(tmp_path / "heldout")
+    existing_fake_study(tmp_path / "default")
+    monkeypatch.setattr(
+        report,
+        "STUDIES",
+        [
+            ("old", "", "ppo_ms", "standard", "old.md", "default"),
+            ("held-out", "", "ppo_ms", "standard", "heldout.md", "heldout"),
+        ],
+    )
+    groups = {
+        s: report.groups_of(report.load_runs(str(tmp_path / f))[0])
+        for s, f in (("old", "default"), ("held-out", "heldout"))
+    }
+    rows = report.study_tests(groups)
+    heldout = {s: (strata, t, p) for study, _, s, strata, t, p in rows if study == "held-out"}
+    assert sorted(heldout) == ["clean_mean", "final_avg_return", "test_mean"]
+    p = {s: t["p"] for s, (_, t, _) in heldout.items()}
+    assert {s: h for s, (_, _, h) in heldout.items()} == pytest.approx(
+        dict(zip(p, report.holm(list(p.values()))))
+    )
+    assert heldout["test_mean"][0]["Swimmer-v5"] == pytest.approx(d["test_mean"]["Swimmer-v5"])
+    old = [(s, t["p"], h) for study, _, s, _, t, h in rows if study == "old"]
+    assert [s for s, *_ in old] == ["final_avg_return", "test_mean", "test_best_mean", "clean_mean"]
+    assert old[-1][1] == old[-1][2]  # the default design: the clean test a family of its own
