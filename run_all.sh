@@ -179,6 +179,90 @@ if [ -n "$RECORDS" ] && [ -d "$RECORDS" ]; then
     [ -d "$record" ] && [ ! -e "$OUT/$(basename "$record")" ] && cp -r "$record" "$OUT/"
   done
 fi
+
+# SLURM=1: the same lines, submitted to SLURM and run nowhere here. Each phase's lines go to
+# OUT_slurm/<phase>.lines (beside OUT, as report.py takes every folder in OUT for a run), with the tasks'
+# logs, and tools/slurm_task.sh runs line $SLURM_ARRAY_TASK_ID of them. Phase 1 is one array. Phase 2 is
+# another, whose task starts once the PPO tasks its threshold reads from have succeeded (afterok on those
+# tasks, set task by task while the array is held; a task whose PPO run failed never runs and is
+# cancelled, --kill-on-invalid-dep). The report is one job after both, whatever they gave (afterany).
+# Partition, account, time and memory come from sbatch's own SBATCH_PARTITION, SBATCH_ACCOUNT,
+# SBATCH_TIMELIMIT and SBATCH_MEM_PER_CPU (or SBATCH_MEM_PER_NODE). A task gets SIGTERM 120 s before its
+# time limit (ppo_ms.py saves and exits 130; slurm_task.sh requeues the task), and a requeued task goes on
+# from its run's resume.pt.
+slurm_submit() {
+  local dir=${OUT}_slurm line n1 n2 p1 p2 rep i k call pattern deps names=() words=()
+  local -A flag
+  if ! command -v sbatch > /dev/null; then
+    echo "error: SLURM=1 submits with sbatch, and there is none here (tools/slurm.sh start makes a cluster)" >&2
+    exit 2
+  fi
+  mkdir -p "$dir"
+  # every job is marked with the study's OUT: a second submission while the first's jobs are queued would
+  # run the same runs twice at once, in the same folders
+  local mark="run_all.sh OUT=$(cd "$OUT" && pwd)"
+  if squeue -h -u "$(id -un)" -o %k | grep -q -x -F -e "$mark"; then
+    echo "error: jobs of an earlier SLURM=1 submission into $OUT are still queued (squeue -u $(id -un)" \
+      "-o '%i %j %T %k'): wait for them, or scancel them" >&2
+    exit 2
+  fi
+  local sbatch=(sbatch --parsable --requeue --open-mode=append --signal=B:TERM@120 --cpus-per-task=1
+    --chdir "$PWD" --comment "$mark")
+  ppo_phase > "$dir/phase1.lines"
+  ms_phase > "$dir/phase2.lines"
+  printf '%q ' "${report[@]}" > "$dir/report.lines"
+  echo >> "$dir/report.lines"
+  n1=$(wc -l < "$dir/phase1.lines")
+  n2=$(wc -l < "$dir/phase2.lines")
+  while read -r line; do  # phase 1's run names, task by task
+    names+=("$(echo "$line" | grep -o -e '--run-name [^ ]*__[^ ]*' | head -n 1 | cut -d ' ' -f 2)")
+  done < "$dir/phase1.lines"
+  p1=$("${sbatch[@]}" --job-name ppo_ms_phase1 --array "1-$n1" --output "$dir/phase1_%A_%a.log" \
+    tools/slurm_task.sh "$dir/phase1.lines")
+  p1=${p1%%;*}
+  echo "run_all.sh: phase 1: job $p1, $n1 tasks (task ${p1}_i runs line i of $dir/phase1.lines)," \
+    "logs $dir/phase1_${p1}_<i>.log" >&2
+  rep=$p1
+  if [ "$n2" -gt 0 ]; then
+    p2=$("${sbatch[@]}" --job-name ppo_ms_phase2 --array "1-$n2" --output "$dir/phase2_%A_%a.log" --hold \
+      --kill-on-invalid-dep=yes tools/slurm_task.sh "$dir/phase2.lines")
+    p2=${p2%%;*}
+    i=0
+    while read -r line; do
+      i=$((i + 1))
+      # the PPO runs the threshold reads: best-return --env-id E --preset P --exp-name B, with --seed S
+      # their run E__B__P__sS, else (THRESHOLD_FROM=all) every seed's
+      call=$(echo "$line" | grep -o -e 'best-return [^)]*') || continue
+      read -ra words <<< "$call"
+      flag=()
+      for ((k = 1; k + 1 < ${#words[@]}; k++)); do flag[${words[k]}]=${words[k + 1]}; done
+      pattern="${flag[--env-id]}__${flag[--exp-name]}__${flag[--preset]}__s${flag[--seed]:-*}"
+      deps=""
+      for k in "${!names[@]}"; do
+        # shellcheck disable=SC2053  # a glob: with THRESHOLD_FROM=all, every seed
+        if [[ ${names[k]} == $pattern ]]; then deps+=":${p1}_$((k + 1))"; fi
+      done
+      if [ -n "$deps" ]; then scontrol update "JobId=${p2}_$i" "Dependency=afterok$deps"; fi
+    done < "$dir/phase2.lines"
+    scontrol release "$p2"
+    echo "run_all.sh: phase 2: job $p2, $n2 tasks (task ${p2}_i runs line i of $dir/phase2.lines), each" \
+      "once the PPO tasks its threshold reads from have succeeded (afterok)," \
+      "logs $dir/phase2_${p2}_<i>.log" >&2
+    rep+=":$p2"
+  fi
+  rep=$("${sbatch[@]}" --job-name ppo_ms_report --dependency "afterany:$rep" --output "$dir/report_%j.log" \
+    tools/slurm_task.sh "$dir/report.lines")
+  rep=${rep%%;*}
+  echo "run_all.sh: report: job $rep after both phases (afterany), log $dir/report_$rep.log;" \
+    "results in $RESULTS/" >&2
+  echo "run_all.sh: watch: squeue -u $(id -un); scontrol show job <job>; sacct -j $p1 (where SLURM keeps" \
+    "accounting); a run's own log is $OUT/<run>.log. scontrol requeue <job>_<i> runs a task again, from" \
+    "its resume.pt; SLURM=1 ./run_all.sh again submits anew, and skips the finished runs" >&2
+}
+if [ "${SLURM:-0}" = 1 ]; then
+  slurm_submit
+  exit 0
+fi
 failed=()
 # run one phase's lines, JOBS at a time; then every run of the phase that did not finish has failed
 run_phase() {
