@@ -1593,7 +1593,8 @@ def act_gap(agent, check):
 
 
 def committed_agents():
-    """Every committed agent.pt (the 5M study's 60) with its act_check.json (report.py act-check)."""
+    """Every committed agent.pt (the 5M study's 60, the held-out study's as they land), each with its
+    act_check.json (report.py act-check)."""
     return sorted(glob.glob(os.path.join(HERE, "results", "**", "agent.pt"), recursive=True))
 
 
@@ -1605,7 +1606,8 @@ def act_check_of(path):
 def test_every_committed_agent_acts_as_its_act_check_records():
     """Portable: states and actions recorded on one machine, act() recomputed here within ACT_ATOL."""
     paths = committed_agents()
-    assert len(paths) == 60
+    assert len([p for p in paths if os.sep + "5m" + os.sep in p]) == 60
+    assert all(os.path.exists(os.path.join(os.path.dirname(p), "act_check.json")) for p in paths)
     gaps = {
         os.path.basename(os.path.dirname(p)): act_gap(ppo_ms.load_agent(p)[0], act_check_of(p)) for p in paths
     }
