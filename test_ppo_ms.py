@@ -1758,6 +1758,7 @@ def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkey
     (tmp_path / "truncated" / "resume.pt").write_bytes(good[: len(good) // 2])
     (tmp_path / "foreign").mkdir()
     torch.save({"agent": {}}, tmp_path / "foreign" / "resume.pt")
+    tiny = ["--total-timesteps", "256", "--num-steps", "64", "--num-minibatches", "4", "--no-progress"]
     cases = [
         (["--resume", str(tmp_path / "run"), "--seed", "2"], "drop --seed"),
         (["--resume", str(tmp_path / "run"), "--no-ms", "--num-steps=32"], "drop --no-ms --num-steps"),
@@ -1765,7 +1766,7 @@ def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkey
         (["--resume", str(tmp_path / "foreign")], "not a resume file of ppo_ms.py"),
         (["--resume", str(tmp_path / "nowhere")], "does not exist"),
         (["--resume", str(tmp_path / "run"), "--eval-only", "--checkpoint", "x"], "--resume"),
-        (["--output-dir", str(tmp_path), "--run-name", "run"], "holds a run"),  # never trained over
+        (["--output-dir", str(tmp_path), "--run-name", "run", *tiny], "holds a run"),  # never trained over
     ]
     for flags, words in cases:
         with pytest.raises(SystemExit) as exit_info:
@@ -1773,6 +1774,25 @@ def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkey
         last = capsys.readouterr().err.strip().splitlines()[-1]
         assert exit_info.value.code == 2 and last.startswith("error:") and words in last, (flags, last)
     assert (tmp_path / "run" / "resume.pt").read_bytes() == good  # nothing was touched
+
+
+def test_a_resume_from_an_older_snapshot_drops_the_rows_after_it(tmp_path, monkeypatch):
+    """As after a kill -9 between two saves: progress.csv holds rows that resume.pt does not; they go."""
+    first_snapshot, real_save = [], ppo_ms.save_resume
+
+    def keep_the_first(run_dir, *a):
+        real_save(run_dir, *a)
+        if not first_snapshot:
+            first_snapshot.append((tmp_path / "run" / "resume.pt").read_bytes())
+
+    monkeypatch.setattr(ppo_ms, "save_resume", keep_the_first)
+    stop_after(monkeypatch, 3)
+    ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, total_timesteps=64 * 2 * 8, save_every=2))
+    monkeypatch.undo()
+    (tmp_path / "run" / "resume.pt").write_bytes(first_snapshot[0])  # iteration 2's, one row behind
+    assert len(load_progress(tmp_path / "run")) == 3
+    ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress"])
+    assert [int(r["global_step"]) for r in load_progress(tmp_path / "run")] == [128 * k for k in range(1, 9)]
 
 
 def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):

@@ -1,14 +1,19 @@
-"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, report.py or
-run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
+"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, report.py,
+declared_tests.py or run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
+87 mutants: 71 in ppo_ms.py (Eq. 4.1-4.5, Dataset_MS, GAE and bootstrapping, the scalers, the update's
+arithmetic, the flags' checks, the saved agent, the noisy test, and --resume, the run folder and the test's
+records), 11 in report.py, 4 in declared_tests.py, 1 in run_all.sh.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
     python tools/mutate.py --only 3 7                           # some of them
     python tools/mutate.py --check                              # each mutant's line is in its file once
 
-Each mutant is a copy of the repository in a temporary folder with one line changed; the tests of
-that file run there with `pytest -x` (stop at the first failure): test_ppo_ms.py minus its slowest
-CLI tests for ppo_ms.py, test_report.py for report.py and run_all.sh. A mutant whose line is not in its file
-exactly once is refused before anything runs.
+Each mutant is a copy of the repository in a temporary folder with one line changed (two, where `ruff
+format` split one statement over lines); the tests of that file run there with `pytest -x` (stop at the
+first failure): test_ppo_ms.py minus its slowest CLI tests for ppo_ms.py, test_report.py for the others.
+Each verdict names the first test that failed; `ERROR test_x.py` there means the mutant broke the import,
+not the behaviour. A mutant whose line is not in its file exactly once is refused before anything runs.
+The suite must pass unmutated first: one that fails catches every mutant.
 
 Left out, as they cannot change behaviour: the clip in act() (the mean action is a Tanh output,
 already inside [-1, 1]); the entropy term's sign in the loss (a constant with a fixed std: no gradient,
@@ -26,7 +31,7 @@ import time
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository, one level up
 LOSS = "loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss"
-V_LOSS = 'v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef,'
+V_LOSS = 'new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss'
 PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()'
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
@@ -41,7 +46,7 @@ MUTANTS = {
             "mean = mean",
         ),
         ("Eq. 4.2: MS draws with probability p, not 1 - p", "< args.ms_p).numpy()", "> args.ms_p).numpy()"),
-        ("Eq. 4.2: MS never becomes active", "ms_active = ms_trained", "ms_active = False"),
+        ("Eq. 4.2: MS never becomes active", "ms_active = run.ms_trained", "ms_active = False"),
         (
             "Eq. 4.3: mixture weights swapped",
             "torch.stack([agent_lp + log_p, ms_lp + log_1mp])",
@@ -54,8 +59,8 @@ MUTANTS = {
         ),
         (
             "Eq. 4.3: the drawer's flag inverted",
-            '~b["ms_drawn"], args.behavior_logprob)',
-            'b["ms_drawn"], args.behavior_logprob)',
+            'args.ms_p, ~b["ms_drawn"], args.behavior_logprob',
+            'args.ms_p, b["ms_drawn"], args.behavior_logprob',
         ),
         (
             "Eq. 4.3: the ratio inverted",
@@ -110,8 +115,8 @@ MUTANTS = {
         ),
         (
             "std schedule on iterations",
-            "std = std_schedule(run.global_step,",
-            "std = std_schedule(iteration * 100,",
+            "    std = std_schedule(run.global_step,",  # the indent: not last_std's line in train()
+            "    std = std_schedule(iteration * 100,",
         ),
         ("dynamic threshold keeps what falls below", "ms_dataset.drop_below(run.threshold)", "pass"),
         (
@@ -169,7 +174,7 @@ MUTANTS = {
         (
             "the video records a frame too few",
             "if video_dir and k < video_episodes:  # the frame of the state acted on",
-            "if video_dir and k < video_episodes and lengths[-1]:  # the frame of the state acted on",
+            "if video_dir and k < video_episodes and episode_length:  # the frame of the state acted on",
         ),
         # the update's own arithmetic
         (
@@ -185,11 +190,11 @@ MUTANTS = {
         (
             "the critic trained towards the advantages",
             V_LOSS,
-            'v_loss = value_loss(new_value, b["values"][idx], b["advantages"][idx], args.clip_coef,',
+            'new_value, b["values"][idx], b["advantages"][idx], args.clip_coef, args.clip_vloss',
         ),
         (
             "no learning-rate annealing",
-            "lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0)",
+            "lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)",
             "lr = args.learning_rate",
         ),
         (
@@ -207,8 +212,8 @@ MUTANTS = {
         ("no gradient clipping", "nn.utils.clip_grad_norm_(net.parameters(), args.max_grad_norm)", "pass"),
         (
             "MS's gradient not clipped",
-            "for net in (agent, ms) if train_ms else (agent,):",
-            "for net in (agent,):",
+            "nets = (agent, ms) if train_ms else (agent,)",
+            "nets = (agent,)",
         ),
         ("norm_adv ignored", "if args.norm_adv:", "if False:"),
         # exact values
@@ -236,47 +241,76 @@ MUTANTS = {
         ),
         (
             "check_args reads ] as open",
-            '(value <= high if interval[-1] == "]" else value < high)',
-            '(value < high if interval[-1] == "]" else value < high)',
+            "below_high = value <= high if closed_high else value < high",
+            "below_high = value < high if closed_high else value < high",
         ),
         (
             "check_args reads [ as open",
-            '(low <= value if interval[0] == "[" else low < value)',
-            '(low < value if interval[0] == "[" else low < value)',
+            "above_low = low <= value if closed_low else low < value",
+            "above_low = low < value if closed_low else low < value",
         ),
         # round trips
         (
             "load_agent ignores norm_obs",
-            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], *bounds)',
-            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], True, *bounds)',
+            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high)',
+            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], True, low, high)',
         ),
         (
             "load_agent drops the action bounds",
-            'bounds = [None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high")]',
-            "bounds = [None, None]",
+            'low, high = (None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high"))',
+            "low, high = None, None",
         ),
         (
             "save_agent drops the action bounds",
-            "bounds = {k: None if b is None else b.tolist() "
-            'for k, b in (("low", agent.low), ("high", agent.high))}',
-            'bounds = {"low": None, "high": None}',
+            # one entry a line since `ruff format`: the two lines together, found once
+            '"low": None if agent.low is None else agent.low.tolist(),\n'
+            '        "high": None if agent.high is None else agent.high.tolist(),\n',
+            '"low": None,\n        "high": None,\n',
         ),
         (
             "--save-best saves every iteration",
-            "if args.save_best and avg_return > best_avg_return:",
+            "if args.save_best and avg_return > run.best_avg_return:",
             "if args.save_best:",
         ),
-        ("--save-best never raises its bar", "best_avg_return = avg_return", "pass"),
+        ("--save-best never raises its bar", "run.best_avg_return = avg_return", "pass"),
         (
             "every noisy-test episode from reset(seed=eval_seed)",
-            "env.reset(seed=seed + k), [], False",
-            "env.reset(seed=seed), [], False",
+            "obs, _ = env.reset(seed=seed + k)",
+            "obs, _ = env.reset(seed=seed)",
         ),
         (
             "SIGTERM's handler restored only when the loop ends normally",
-            "finally:  # whatever ends the loop, SIGTERM gets its old handler back",
-            "else:  # whatever ends the loop, SIGTERM gets its old handler back",
+            "finally:  # whatever ends the loop, the caller's handlers come back",
+            "else:  # whatever ends the loop, the caller's handlers come back",
         ),
+        # nothing lost: --resume, the run folder, the test's records
+        ("a resume forgets Adam's moments", 'self.optimizer.load_state_dict(state["optimizer"])', "pass"),
+        ("a resume forgets MS's generator", "self.ms_rng.set_state(ms_rng)", "pass"),
+        (
+            "a resume keeps progress.csv's rows after resume.pt (those iterations logged twice)",
+            "os.truncate(path, progress_bytes)",
+            "pass",
+        ),
+        ("a finished run keeps its resume.pt", 'os.remove(os.path.join(run_dir, "resume.pt"))', "pass"),
+        ("SIGTERM and Ctrl-C ignored: the run goes on to its end", "stop.append(signum)", "pass"),
+        (
+            "--eval-only writes beside the checkpoint by default again",
+            "run_dir = os.path.join(args.output_dir, args.run_name or "
+            'f"{trained_run}__test__{int(time.time())}")',
+            "run_dir = os.path.join(args.output_dir, args.run_name) if args.run_name "
+            'else (os.path.dirname(path) or ".")',
+        ),
+        (
+            "--eval-only replaces a test record without --overwrite",
+            "if os.path.exists(record) and not args.overwrite:",
+            "if False:",
+        ),
+        (
+            "a new run trains into a folder that holds a run",
+            "if not args.resume and not args.overwrite and os.path.exists(os.path.join(run_dir, kept)):",
+            "if False:",
+        ),
+        ("--resume lets other flags through (and drops them)", "if others:", "if False:"),
     ],
     "tools/report.py": [
         (
@@ -403,7 +437,7 @@ def refused(chosen):
 
 
 def run_mutant(path, old, new):
-    """True if the suite catches the mutant."""
+    """(caught, by): True if the suite catches the mutant, and the first test that failed on it."""
     with tempfile.TemporaryDirectory() as tmp:
         for name in repository_files():
             source = os.path.join(HERE, name)
@@ -422,8 +456,13 @@ def run_mutant(path, old, new):
         try:
             r = subprocess.run(command, cwd=tmp, capture_output=True, text=True, timeout=900, env=env)
         except subprocess.TimeoutExpired:  # the suite, which takes a minute or two, hung on the bug: caught
-            return True
-        return r.returncode != 0
+            return True, "a timeout"
+        # pytest's summary: `FAILED test_x.py::test_y - ...`, or `ERROR test_x.py` where the mutant breaks
+        # the import (a mutant that plants a syntax error, not a bug)
+        failed = [line.split()[1] for line in r.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+        if r.returncode == 0:
+            return False, ""
+        return True, failed[0] if failed else f"pytest's exit code {r.returncode}"
 
 
 def main():
@@ -446,11 +485,13 @@ def main():
     caught = 0
     for k, (path, description, old, new) in chosen:
         start = time.time()
-        hit = run_mutant(path, old, new)
+        hit, by = run_mutant(path, old, new)
         caught += hit
         seconds = time.time() - start
         verdict = "caught" if hit else "MISSED"
         print(f"{k:3d} {verdict:7s} {seconds:5.0f} s  {path}: {description}", flush=True)
+        if by:
+            print(f"{'':17s}by {by}", flush=True)
     print(f"mutation score: {caught} of {len(chosen)} mutants caught")
     sys.exit(0 if caught == len(chosen) else 1)
 
