@@ -8,8 +8,10 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 import types
 
 import numpy as np
@@ -1558,3 +1560,33 @@ def test_the_front_page_reads_a_heldout_study_with_its_design(tmp_path, monkeypa
     old = [(s, t["p"], h) for study, _, s, _, t, h in rows if study == "old"]
     assert [s for s, *_ in old] == ["final_avg_return", "test_mean", "test_best_mean", "clean_mean"]
     assert old[-1][1] == old[-1][2]  # the default design: the clean test a family of its own
+
+
+def test_run_all_resumes_an_interrupted_run_instead_of_restarting_it(tmp_path):
+    """A run stopped by SIGTERM keeps its resume.pt; run_all.sh's line for it then goes on from there."""
+    env = dict(QUICK="1", ENVS="Hopper-v4", TOTAL_TIMESTEPS="40960", EXTRA="--save-every 1 --num-steps 512")
+    line = [c for c in run_all(tmp_path, DRY_RUN="1", **env).stdout.splitlines() if "--exp-name ppo " in c][0]
+    name = "Hopper-v4__ppo__standard__s1"
+    progress = tmp_path / "runs" / name / "progress.csv"
+    run_env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # the line's shell waits for ppo_ms.py to save, as tools/slurm_task.sh has it wait
+    first = subprocess.Popen(
+        ["bash", "-c", f"trap : TERM; {line}"], cwd=ROOT, env=run_env, start_new_session=True
+    )
+    try:
+        while first.poll() is None and not (progress.exists() and progress.read_text().count("\n") > 3):
+            time.sleep(0.05)
+        assert first.poll() is None, "the run ended before it was stopped"
+        os.killpg(first.pid, signal.SIGTERM)  # as a cluster's time limit would
+        first.wait(timeout=300)
+    finally:
+        if first.poll() is None:
+            os.killpg(first.pid, signal.SIGKILL)
+    stopped = json.loads((tmp_path / "runs" / name / "summary.json").read_text())
+    assert stopped["interrupted"] and (tmp_path / "runs" / name / "resume.pt").exists()
+    subprocess.run(["bash", "-c", line], cwd=ROOT, env=run_env, check=True, timeout=600)
+    summary = json.loads((tmp_path / "runs" / name / "summary.json").read_text())
+    assert summary["resumed_at_steps"] == [stopped["global_step"]] and not summary["interrupted"]
+    steps = [int(row.split(",")[0]) for row in progress.read_text().splitlines()[1:]]
+    assert steps == [512 * k for k in range(1, 81)] and summary["global_step"] == 40960
+    assert (tmp_path / "runs" / name / "eval.json").exists()
