@@ -1136,7 +1136,13 @@ def train(args):
     writer.close()
     progress_file.close()
     if interrupted:
-        print(f"interrupted: agent.pt, summary.json and resume.pt in {run_dir}", file=sys.stderr)
+        if os.path.exists(os.path.join(run_dir, "resume.pt")):
+            print(
+                f"interrupted: agent.pt, summary.json in {run_dir}; --resume {run_dir} goes on",
+                file=sys.stderr,
+            )
+        else:  # a second Ctrl-C before the first save: nothing to resume from
+            print(f"interrupted: agent.pt, summary.json in {run_dir}; no resume.pt yet", file=sys.stderr)
     else:
         if os.path.exists(os.path.join(run_dir, "resume.pt")):  # the run is complete: its records stay small
             os.remove(os.path.join(run_dir, "resume.pt"))
