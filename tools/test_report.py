@@ -1532,6 +1532,90 @@ def test_the_default_design_writes_the_results_md_it_wrote_before_the_heldout_de
     assert "## Robustness of the normalisation: PPO_MS against PPO" in lines
 
 
+HELDOUT_RUNS = os.path.join(ROOT, "results", "heldout", "runs")
+HELDOUT_FILES = sorted(
+    ["summary.json", "progress.csv", "eval.json", "eval.csv", "eval_clean.json", "eval_clean.csv"]
+    + ["agent.pt", "act_check.json"]
+)
+
+
+def read_json(*parts):
+    with open(os.path.join(*parts)) as f:
+        return json.load(f)
+
+
+def test_every_committed_heldout_record_is_complete_and_of_the_declared_design():
+    """results/heldout/runs, as far as the grid got: each record holds its 8 files, trained 5M steps (2,441
+    whole rollouts) by the one pinned ppo_ms.py, both 500-episode tests from eval seed 12345 by that same
+    file, and each PPO_MS run's threshold is Eq. 5.1 with factor 0.8 on the best episode of its seed's PPO
+    run."""
+    import ppo_ms
+
+    names = sorted(os.listdir(HELDOUT_RUNS))
+    assert names, "no held-out record committed"
+    versions = set()
+    for name in names:
+        env, method, preset, seed = name.split("__")
+        assert (env in HELDOUT_ENVS, method, preset, seed) in [
+            (True, m, "standard", f"s{k}") for m in ("ppo", "ppo_ms") for k in range(1, 6)
+        ], name
+        assert sorted(os.listdir(os.path.join(HELDOUT_RUNS, name))) == HELDOUT_FILES, name
+        s = read_json(HELDOUT_RUNS, name, "summary.json")
+        assert (s["env_id"], s["exp_name"], f"s{s['seed']}", s["std_preset"]) == (env, method, seed, preset)
+        assert (s["total_timesteps"], s["global_step"], s["interrupted"]) == (5_000_000, 4_999_168, False), (
+            name
+        )
+        assert (
+            s["ms_enabled"] == (method == "ppo_ms")
+            and s["ms_p"] == 0.95
+            and s["ms_threshold_mode"] == "fixed"
+        )
+        with open(os.path.join(HELDOUT_RUNS, name, "progress.csv")) as f:
+            assert len(f.read().splitlines()) == 1 + 2441, name
+        versions.add((s["code_sha256"], s["git_commit"]))
+        for test, noise in (("eval.json", "mixed"), ("eval_clean.json", "none")):
+            e = read_json(HELDOUT_RUNS, name, test)
+            assert (e["env_id"], e["episodes"], e["noise"], e["eval_seed"]) == (env, 500, noise, 12345), name
+            assert e["code_sha256"] == e["trained_code_sha256"] == s["code_sha256"], name
+        if method == "ppo_ms":
+            partner = name.replace("__ppo_ms__", "__ppo__")
+            assert partner in names, f"{name} before its PPO run"
+            best = read_json(HELDOUT_RUNS, partner, "summary.json")["best_return"]
+            assert s["ms_threshold"] == pytest.approx(ppo_ms.threshold_ms(best, 0.8), rel=1e-9, abs=1e-9), (
+                name
+            )
+    assert len(versions) == 1, f"the records come from {len(versions)} code versions: {versions}"
+
+
+def test_the_heldout_declaration_precedes_every_record_and_carries_none():
+    """The commit that added results/heldout/README.md adds no record; every record's commit descends from it
+    and is the commit its runs trained from or a later one."""
+    git = shutil.which("git")
+    if not git or subprocess.run([git, "-C", ROOT, "rev-parse"], capture_output=True).returncode:
+        pytest.skip("not a git checkout: the order of commits cannot be read")
+
+    def log(*args):
+        out = subprocess.run([git, "-C", ROOT, "log", "--format=%H", *args], capture_output=True, text=True)
+        return out.stdout.split()
+
+    declared = log("--diff-filter=A", "--", "results/heldout/README.md")
+    assert len(declared) == 1
+    added = subprocess.run(
+        [git, "-C", ROOT, "show", "--name-only", "--format=", declared[0]], capture_output=True, text=True
+    ).stdout.split()
+    assert "results/heldout/README.md" in added
+    assert not [p for p in added if p.startswith("results/heldout/runs/")]
+    record_commits = log("--", "results/heldout/runs")
+    assert record_commits
+    for commit in record_commits:
+        ancestor = [git, "-C", ROOT, "merge-base", "--is-ancestor", declared[0], commit]
+        assert subprocess.run(ancestor).returncode == 0 and commit != declared[0], commit
+    trained_from = {
+        read_json(HELDOUT_RUNS, n, "summary.json")["git_commit"] for n in os.listdir(HELDOUT_RUNS)
+    }
+    assert trained_from == {declared[0]}, trained_from
+
+
 def test_the_front_page_reads_a_heldout_study_with_its_design(tmp_path, monkeypatch):
     """study_tests: a study marked heldout in STUDIES gets the held-out family (three rows, Holm over three,
     one scale); the default studies keep theirs."""
