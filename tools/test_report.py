@@ -1588,8 +1588,8 @@ def test_every_committed_heldout_record_is_complete_and_of_the_declared_design()
 
 
 def test_the_heldout_declaration_precedes_every_record_and_carries_none():
-    """The commit that added results/heldout/README.md adds no record; every record's commit descends from it
-    and is the commit its runs trained from or a later one."""
+    """The commit that added results/heldout/README.md adds no record; every record's commit comes after
+    it, and every record trained from it (the grid's pinned worktree)."""
     git = shutil.which("git")
     if not git or subprocess.run([git, "-C", ROOT, "rev-parse"], capture_output=True).returncode:
         pytest.skip("not a git checkout: the order of commits cannot be read")
