@@ -139,9 +139,9 @@ def test_slurm_requeued_task_resumes_and_runs_every_iteration_once(tmp_path, job
         stopped = json.loads((out / RUNS[0] / "summary.json").read_text())
         assert stopped["interrupted"] and (out / RUNS[0] / "resume.pt").is_file()
         assert squeue("-j", phase2, "-o", "%T").split() == ["PENDING"]  # its PPO run is not done
-        # a requeued job waits 120 s (SLURM's BeginTime); this one may start again once a second has passed:
-        # slurmd refuses a try whose credential dates from the second its last try's was revoked ("Job
-        # credential revoked" in slurmctld.log; the task then ends FAILED 1:0)
+        # a requeued job waits 120 s (SLURM's BeginTime); this one may start again in a later second than its
+        # last try's revocation (2 s makes sure the clock's second has changed): slurmd refuses a try whose
+        # credential dates from that second ("Job credential revoked" in slurmctld.log; it ends FAILED 1:0)
         time.sleep(2)
         subprocess.run(["scontrol", "update", f"JobId={task}", "StartTime=now"], check=True, timeout=30)
         return stopped
