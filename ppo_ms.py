@@ -46,6 +46,9 @@ REFERENCE_BEST_RETURNS = {
     "BipedalWalker-v3": 312.0,
     "HalfCheetah-v4": 9709.3,
     "Hopper-v4": 3960.5,
+    "LunarLanderContinuous-v3": 311.1,
+    "Swimmer-v5": 136.7,
+    "Walker2d-v5": 5373.7,
 }
 # Table 1: (std_init, std_decay_rate, std_decay_freq, std_min)
 STD_PRESETS = {"standard": (0.6, 0.05, 250_000, 0.1), "greedy": (0.6, 0.08, 150_000, 0.01)}

@@ -711,17 +711,26 @@ def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):
     assert empty.returncode == 2 and empty.stderr.startswith("error: no finished ppo_weak runs")
 
 
-def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_study():
-    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on results/5m/runs: the 5M study's
-    PPO runs, 5 seeds of each paper env at the paper's budget. Code and records cannot drift apart (the table
-    holds the records' medians rounded to 0.1, the same on every machine)."""
+def test_ppo_ms_threshold_table_is_reference_returns_of_the_committed_studies():
+    """ppo_ms.py's REFERENCE_BEST_RETURNS is `report.py reference-returns` on the PPO runs of results/5m/runs
+    (the paper's four envs) and results/heldout/runs (the three held-out envs): 5 seeds of each env at the
+    paper's budget. Code and records cannot drift apart (the table holds the records' medians rounded to 0.1,
+    the same on every machine)."""
     import ppo_ms
 
-    table = report.reference_returns(report.load_runs(os.path.join(ROOT, "results", "5m", "runs"))[0])
+    runs = [
+        r
+        for study in ("5m", "heldout")
+        for r in report.load_runs(os.path.join(ROOT, "results", study, "runs"))[0]
+    ]
+    table = report.reference_returns(runs)
     assert {env: value for env, (value, _, _) in table.items()} == ppo_ms.REFERENCE_BEST_RETURNS
+    assert sorted(table) == sorted(
+        ["Ant-v4", "BipedalWalker-v3", "HalfCheetah-v4", "Hopper-v4", *HELDOUT_ENVS]
+    )
     assert [(sorted(seeds), budgets) for _, seeds, budgets in table.values()] == [
         (list(range(1, 6)), ["5000000"])
-    ] * 4
+    ] * 7
 
 
 # ----------------------------------------------------------------------------- report.py: the declared tests
