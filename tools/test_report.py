@@ -1596,12 +1596,18 @@ def test_every_committed_heldout_record_is_complete_and_of_the_declared_design()
     assert len(versions) == 1, f"the records come from {len(versions)} code versions: {versions}"
 
 
+def git_or_skip(what):
+    """git's path, or skip: outside a git checkout `what` cannot be read."""
+    git = shutil.which("git")
+    if not git or subprocess.run([git, "-C", ROOT, "rev-parse"], capture_output=True).returncode:
+        pytest.skip(f"not a git checkout: {what} cannot be read")
+    return git
+
+
 def test_the_heldout_declaration_precedes_every_record_and_carries_none():
     """The commit that added results/heldout/README.md adds no record; every record's commit comes after
     it, and every record trained from it (the grid's pinned worktree)."""
-    git = shutil.which("git")
-    if not git or subprocess.run([git, "-C", ROOT, "rev-parse"], capture_output=True).returncode:
-        pytest.skip("not a git checkout: the order of commits cannot be read")
+    git = git_or_skip("the order of commits")
 
     def log(*args):
         out = subprocess.run([git, "-C", ROOT, "log", "--format=%H", *args], capture_output=True, text=True)
@@ -1623,6 +1629,31 @@ def test_the_heldout_declaration_precedes_every_record_and_carries_none():
         read_json(HELDOUT_RUNS, n, "summary.json")["git_commit"] for n in os.listdir(HELDOUT_RUNS)
     }
     assert trained_from == {declared[0]}, trained_from
+
+
+def declared_sections(text):
+    """The page's '## Design' and '## The declared tests' sections, as one string."""
+    keep, out = False, []
+    for line in text.splitlines():
+        if line.startswith("## "):
+            keep = line in ("## Design", "## The declared tests")
+        if keep:
+            out.append(line)
+    return "\n".join(out)
+
+
+def test_the_heldout_page_keeps_its_declared_sections_as_committed_before_the_runs():
+    """Results are added to results/heldout/README.md, never into its design or its declared tests: both
+    sections equal the ones of the commit that declared them."""
+    git = git_or_skip("the declaring commit")
+    log = [git, "-C", ROOT, "log", "--format=%H", "--diff-filter=A", "--", "results/heldout/README.md"]
+    declared = subprocess.run(log, capture_output=True, text=True).stdout.split()[-1]
+    show = [git, "-C", ROOT, "show", f"{declared}:results/heldout/README.md"]
+    then = declared_sections(subprocess.run(show, capture_output=True, text=True, check=True).stdout)
+    with open(os.path.join(ROOT, "results", "heldout", "README.md")) as f:
+        now = declared_sections(f.read())
+    assert "sign-flip" in then and "Three primary tests" in then
+    assert now == then
 
 
 def test_the_front_page_reads_a_heldout_study_with_its_design(tmp_path, monkeypatch):
