@@ -1620,6 +1620,7 @@ STUDIES = [
     ("5M", "results/5m/runs", "ppo_ms", "standard", "results/5m/README.md", "default"),
     ("factor", "results/factor/runs/test", "ppo_ms_tuned", "standard", "results/factor/README.md", "default"),
     ("greedy", "results/greedy/runs", "ppo_ms", "greedy", "results/greedy/README.md", "default"),
+    ("heldout", "results/heldout/runs", "ppo_ms", "standard", "results/heldout/README.md", "heldout"),
 ]
 AFTER_READING = ("1M",)  # the rule came after these records had been read: the outcome is exploratory
 CLAIMS = {
@@ -1666,7 +1667,8 @@ def summary_lines(root=ROOT):
     overall = holm([t["p"] for *_, t, _ in rows])
     lines = [
         "d: PPO_MS minus PPO of the same env and seed, divided by PPO's mean minus the random return on "
-        "the env (the clean test: by PPO's mean final training return minus the random return), pooled "
+        "the env (the clean test, and every test of the held-out study: by PPO's mean final training return "
+        "minus the random return), pooled "
         "over the study's envs; 0 is no effect, +1 is as much again as PPO's score above random. A test "
         "passes when its Holm-adjusted p (over the study's primary tests) is below 0.05. The largest env's "
         "share above 100%: the other envs' pairs pull the other way.",
