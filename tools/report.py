@@ -1668,10 +1668,9 @@ def summary_lines(root=ROOT):
     lines = [
         "d: PPO_MS minus PPO of the same env and seed, divided by PPO's mean minus the random return on "
         "the env (the clean test, and every test of the held-out study: by PPO's mean final training return "
-        "minus the random return), pooled "
-        "over the study's envs; 0 is no effect, +1 is as much again as PPO's score above random. A test "
-        "passes when its Holm-adjusted p (over the study's primary tests) is below 0.05. The largest env's "
-        "share above 100%: the other envs' pairs pull the other way.",
+        "minus the random return), pooled over the study's envs; 0 is no effect, +1 is as much again as "
+        "PPO's score above random. A test passes when its Holm-adjusted p (over the study's primary "
+        "tests) is below 0.05. The largest env's share above 100%: the other envs' pairs pull the other way.",
         "",
         *header(
             "study",

@@ -1604,23 +1604,24 @@ def git_or_skip(what):
     return git
 
 
+def git_log(git, *args):
+    """The commits (hashes) `git log` lists for args, newest first."""
+    out = subprocess.run([git, "-C", ROOT, "log", "--format=%H", *args], capture_output=True, text=True)
+    return out.stdout.split()
+
+
 def test_the_heldout_declaration_precedes_every_record_and_carries_none():
     """The commit that added results/heldout/README.md adds no record; every record's commit comes after
     it, and every record trained from it (the grid's pinned worktree)."""
     git = git_or_skip("the order of commits")
-
-    def log(*args):
-        out = subprocess.run([git, "-C", ROOT, "log", "--format=%H", *args], capture_output=True, text=True)
-        return out.stdout.split()
-
-    declared = log("--diff-filter=A", "--", "results/heldout/README.md")
+    declared = git_log(git, "--diff-filter=A", "--", "results/heldout/README.md")
     assert len(declared) == 1
     added = subprocess.run(
         [git, "-C", ROOT, "show", "--name-only", "--format=", declared[0]], capture_output=True, text=True
     ).stdout.split()
     assert "results/heldout/README.md" in added
     assert not [p for p in added if p.startswith("results/heldout/runs/")]
-    record_commits = log("--", "results/heldout/runs")
+    record_commits = git_log(git, "--", "results/heldout/runs")
     assert record_commits
     for commit in record_commits:
         ancestor = [git, "-C", ROOT, "merge-base", "--is-ancestor", declared[0], commit]
@@ -1646,8 +1647,7 @@ def test_the_heldout_page_keeps_its_declared_sections_as_committed_before_the_ru
     """Results are added to results/heldout/README.md, never into its design or its declared tests: both
     sections equal the ones of the commit that declared them."""
     git = git_or_skip("the declaring commit")
-    log = [git, "-C", ROOT, "log", "--format=%H", "--diff-filter=A", "--", "results/heldout/README.md"]
-    declared = subprocess.run(log, capture_output=True, text=True).stdout.split()[-1]
+    declared = git_log(git, "--diff-filter=A", "--", "results/heldout/README.md")[-1]
     show = [git, "-C", ROOT, "show", f"{declared}:results/heldout/README.md"]
     then = declared_sections(subprocess.run(show, capture_output=True, text=True, check=True).stdout)
     with open(os.path.join(ROOT, "results", "heldout", "README.md")) as f:
