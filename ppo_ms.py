@@ -19,6 +19,7 @@ import io
 import json
 import math
 import os
+import platform
 import random
 import shutil
 import signal
@@ -62,6 +63,9 @@ class Args:
     exp_name: str = "ppo_ms"  # the name of this experiment, part of the default run name
     seed: int = 1  # seed of torch, numpy and the envs; MS uses its own generator seeded from it
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
+    compile: bool = (
+        False  # torch.compile the update's minibatch loss (faster once warm; needs a C++ compiler)
+    )
     output_dir: str = "runs"  # folder holding the run folders
     run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
     progress: bool = True  # show a progress bar
@@ -130,10 +134,20 @@ def threshold_ms(best_return, factor):
     return best_return - (1.0 - factor) * abs(best_return)
 
 
+def log_of(std):
+    """log(std) of a number, or of a tensor (the compiled update's std)."""
+    return torch.log(std) if torch.is_tensor(std) else math.log(std)
+
+
 def gaussian_logprob(action, mean, std):
     """log N(action; mean, std^2 I), summed over action dims."""
     z = (action - mean) / std
-    return (-0.5 * z * z - math.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return (-0.5 * z * z - log_of(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def entropy_of(std, act_dim):
+    """Eq. 3.4's entropy S of N(mean, std^2 I): with the fixed std of Table 1, a constant (detail 1)."""
+    return act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + log_of(std))
 
 
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
@@ -295,20 +309,24 @@ class MSDataset:
     def __len__(self):
         return self.num_pairs
 
-    def record(self, states, actions):
-        """One step of every env: the states acted on and the actions taken (not modified later)."""
-        for (ep_states, ep_actions), state, action in zip(self.current, states, actions):
-            ep_states.append(state)
-            ep_actions.append(action)
+    def record(self, env_index, states, actions):
+        """Consecutive steps of env `env_index`'s episode: the states acted on and the actions taken, as
+        [steps, dim] arrays (recorded once per rollout: a rollout's stretch of each episode)."""
+        ep_states, ep_actions = self.current[env_index]
+        ep_states.append(states)
+        ep_actions.append(actions)
 
     def end_episode(self, env_index, episode_return, threshold):
         """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
         states, actions = self.current[env_index]
         self.current[env_index] = ([], [])
-        if episode_return < threshold or len(states) > self.max_pairs:
+        length = sum(len(stretch) for stretch in states)
+        if episode_return < threshold or length > self.max_pairs:
             return
-        self.episodes.append((episode_return, np.array(states, np.float32), np.array(actions, np.float32)))
-        self.num_pairs += len(states)
+        states = np.concatenate(states).astype(np.float32, copy=False)
+        actions = np.concatenate(actions).astype(np.float32, copy=False)
+        self.episodes.append((episode_return, states, actions))
+        self.num_pairs += length
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
 
@@ -485,6 +503,27 @@ def code_version():
     return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
 
 
+def machine():
+    """The CPU, OS and library versions a record was made on: floats differ from one machine to another."""
+    from importlib.metadata import version
+
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):  # Linux names the model here; platform does not
+        models = [
+            line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")
+        ]
+        cpu = models[0].split(":", 1)[1].strip() if models else cpu
+    packages = ("torch", "numpy", "gymnasium", "mujoco", "box2d")
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "os": platform.platform(),
+        "python": platform.python_version(),
+        **{name: version(name) for name in packages},
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
 def atomic_save(write, path):
     """Write to a temporary file, then rename: a crash never leaves half a file."""
     write(f"{path}.tmp")
@@ -634,6 +673,8 @@ def evaluate_checkpoint(args):
         raise UsageError(f"{record} exists: pass --overwrite to replace it, or test into another folder")
     os.makedirs(run_dir, exist_ok=True)
     torch.set_num_threads(args.torch_threads)
+    if args.compile:
+        print("--compile: nothing to compile in a test (the agent acts on one state at a time)")
     return run_evaluation(agent, args, env_id, run_dir, trained_by)
 
 
@@ -696,17 +737,23 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     )
     agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
     ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
+    ms_draws = ~use_agent.all(axis=1)  # the steps where MS draws for at least one env
+    episode_start = np.zeros(N, int)  # the step each env's episode in progress reached this rollout at
+
+    def record_episode(i, end):  # Dataset_MS: env i's states and clipped actions up to `end` (detail 5)
+        stretch = slice(episode_start[i], end)
+        ms_dataset.record(i, r.obs[stretch, i], np.minimum(np.maximum(r.actions[stretch, i], -1.0), 1.0))
+        episode_start[i] = end
+
     for step in range(T):
         r.obs[step] = run.next_obs
         mean = agent_policy(r.obs[step])
-        if ms and not use_agent[step].all():  # MS's mean only where MS draws
+        if ms and ms_draws[step]:  # MS's mean only where MS draws
             mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
         action = mean + std * noise[step]
         r.actions[step] = action
         policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
-        if ms_dataset is not None:  # each env's episode in progress, clipped actions (detail 5)
-            ms_dataset.record(run.next_obs, policy_action)
         env_action = to_env_action(policy_action, agent.low, agent.high)
         run.next_obs, reward, term, trunc, final_obs = step_envs(envs, env_action)
         done = term | trunc
@@ -726,11 +773,15 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
                 if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
                     run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
                     ms_dataset.drop_below(run.threshold)
+                record_episode(i, step + 1)
                 # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
                 ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
             run.ep_return[i] = 0.0
             run.ep_length[i] = 0
         run.global_step += N
+    if ms_dataset is not None:  # the episodes still running go on in the next rollout
+        for i in range(N):
+            record_episode(i, T)
     r.last_obs = run.next_obs
     return r
 
@@ -782,49 +833,74 @@ def prepare_batch(agent, ms, rollout, std, args):
     return b
 
 
-def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
-    """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics."""
+def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
+    """Eq. 3.4 with the ratio of Eq. 4.3-4.4 on minibatch `idx` of the batch, plus Eq. 4.1's MS loss on
+    pairs `ms_idx` of Dataset_MS (ms None: no MS update). Returns (loss, pg_loss, v_loss, ms_loss, log_ratio).
+    --compile compiles this function; std is then a tensor, so that its decay does not recompile."""
+    nobs = b["nobs"][idx]
+    new_mean = agent.actor_mean(nobs)
+    new_value = agent.critic(nobs).view(-1)
+    new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std)
+    mb_advantages = b["advantages"][idx]
+    if args.norm_adv:
+        mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+    # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
+    pg_loss, log_ratio = clipped_policy_loss(
+        new_logprob, b["behavior_lp"][idx], mb_advantages, args.clip_coef
+    )
+    v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss)
+    # Eq. 3.4; its entropy S is a constant with a fixed std (no gradient), kept in the loss (detail 1)
+    loss = pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss
+    if args.penalty_coef:  # Eq. 4.5's penalty in the loss only if --penalty-coef > 0
+        loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()
+    ms_loss = None
+    if ms is not None:  # Eq. 4.1, Alg. 1's update(MS, Dataset_MS): MSE to the stored actions (detail 5)
+        ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
+        loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
+    return loss, pg_loss, v_loss, ms_loss, log_ratio
+
+
+def clip_grad_norms_(param_lists, max_norm):
+    """nn.utils.clip_grad_norm_ on each list of parameters (the agent's, MS's: a norm each, as the method
+    has it), its arithmetic in one pass: the same bits with a third of the calls."""
+    grads = [[p.grad for p in params] for params in param_lists]
+    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
+    start = 0
+    for net_grads in grads:
+        total_norm = torch.linalg.vector_norm(torch.stack(norms[start : start + len(net_grads)]), 2.0)
+        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
+        start += len(net_grads)
+
+
+def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minibatch_loss):
+    """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics.
+    loss_fn: minibatch_loss, or its compiled form (--compile)."""
     batch_size, act_dim = b["actions"].shape
     minibatch_size = batch_size // args.num_minibatches
-    # Eq. 3.4's entropy S: a constant with a fixed std (no gradient), kept in the loss and logged (detail 1)
-    entropy = act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(std))
+    entropy = entropy_of(std, act_dim)
     clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs
     train_ms = ms is not None and len(ms_dataset) > 0
-    ms_loss = None
-    nets = (agent, ms) if train_ms else (agent,)
+    ms_states = ms_actions = ms_idx = ms_loss = None
+    param_lists = [list(agent.parameters())]
     if train_ms:
         ms_states, ms_actions = ms_dataset.tensors()
-        ms_nstates = agent.obs_norm(ms_states)
+        ms_states = agent.obs_norm(ms_states)
+        param_lists.append(list(ms.parameters()))
+    loss_std = torch.tensor(std) if args.compile else std  # compiled: a tensor, so no recompile at a decay
     for epoch in range(args.update_epochs):  # noqa: B007 (read after the loop: the epochs run)
         perm = torch.randperm(batch_size)
         epoch_log_ratio = torch.empty(batch_size)
         for start in range(0, batch_size, minibatch_size):
             idx = perm[start : start + minibatch_size]
-            new_mean = agent.actor_mean(b["nobs"][idx])
-            new_value = agent.critic(b["nobs"][idx]).view(-1)
-            new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std)
-            mb_advantages = b["advantages"][idx]
-            if args.norm_adv:
-                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-            # Eq. 4.3-4.4: clipped surrogate with the ratio against the behaviour policy
-            pg_loss, log_ratio = clipped_policy_loss(
-                new_logprob, b["behavior_lp"][idx], mb_advantages, args.clip_coef
-            )
-            v_loss = value_loss(
-                new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss
-            )
-            # Eq. 3.4 with the ratio of Eq. 4.3; Eq. 4.5's penalty only if --penalty-coef > 0
-            loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
-            if args.penalty_coef:
-                loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()
-            if train_ms:  # Eq. 4.1, Alg. 1's update(MS, Dataset_MS): MSE to the stored actions (detail 5)
+            if train_ms:  # MS's minibatch from its own generator (detail 6)
                 ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
-                ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
-                loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
-            optimizer.zero_grad()
+            loss, pg_loss, v_loss, ms_loss, log_ratio = loss_fn(
+                agent, ms if train_ms else None, b, idx, ms_states, ms_actions, ms_idx, loss_std, args
+            )
+            for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
+                param.grad = None
             loss.backward()
-            for net in nets:
-                nn.utils.clip_grad_norm_(net.parameters(), args.max_grad_norm)
+            clip_grad_norms_(param_lists, args.max_grad_norm)
             optimizer.step()
             epoch_log_ratio[idx] = log_ratio.detach()
         kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)
@@ -852,6 +928,61 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng):
         "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
         "agent_clip_fraction": n_clipped_agent / max(1, agent_samples),
     }
+
+
+def compile_loss(args, obs_dim, act_dim):
+    """--compile: minibatch_loss through torch.compile (the forward and the loss; AOTAutograd compiles their
+    backward), warmed up on throwaway nets and data: the run's weights and generators are not touched.
+    The rollout's numpy actor and the clip and Adam step stay eager: compiled, they were no faster.
+    Returns (the compiled function, its warm-up in seconds), or a UsageError where compiling fails."""
+    start = time.time()
+    torch.set_num_threads(args.torch_threads)  # inductor writes its kernels for this many threads
+    compiled = torch.compile(minibatch_loss, fullgraph=True)  # fullgraph: a graph break is an error
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    data = torch.Generator().manual_seed(0)
+    with torch.random.fork_rng(devices=[]):  # nn.Linear's constructor draws from the main generator
+        agent = Agent(obs_dim, act_dim, args.norm_obs)
+        ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=data)
+    b = {
+        k: torch.randn(batch_size, generator=data) for k in ("advantages", "behavior_lp", "values", "returns")
+    }
+    b["nobs"] = torch.randn(batch_size, obs_dim, generator=data)
+    b["actions"] = torch.randn(batch_size, act_dim, generator=data)
+    ms_states = torch.randn(1000, obs_dim, generator=data)
+    ms_actions = torch.randn(1000, act_dim, generator=data)
+    torch._dynamo.mark_dynamic(ms_states, 0)  # Dataset_MS grows: one graph for every size
+    torch._dynamo.mark_dynamic(ms_actions, 0)
+    idx = torch.arange(minibatch_size)
+    ms_idx = torch.arange(minibatch_size)  # not idx itself: dynamo would guard on the two being one
+    try:  # without MS (PPO, or Dataset_MS still empty), then with it
+        for warm_ms in (None, ms) if args.ms else (None,):
+            inputs = (agent, warm_ms, b, idx, ms_states, ms_actions, ms_idx, torch.tensor(0.5), args)
+            compiled(*inputs)[0].backward()
+    except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
+        reason = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"[:300]
+        raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
+    return compiled, time.time() - start
+
+
+def eager_when_dynamo_gives_up(compiled):
+    """The compiled loss until dynamo gives up on it (past its recompile limit, an error under fullgraph):
+    then one line says so, and the run goes on with the eager minibatch_loss instead of stopping."""
+    current = [compiled]
+
+    def loss_fn(*inputs):
+        try:
+            return current[0](*inputs)
+        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
+            if current[0] is minibatch_loss:
+                raise
+            print(
+                f"warning: --compile gave up ({type(e).__name__}); the update goes on eager", file=sys.stderr
+            )
+            current[0] = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
 
 
 # progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
@@ -887,6 +1018,7 @@ class Learner:
     ms_dataset: MSDataset | None
     reward_scaler: RewardScaler | None
     ms_rng: torch.Generator
+    loss_fn: object = minibatch_loss  # or its compiled form (--compile)
 
     def state(self):
         """Every weight, moment, statistic and generator: resume.pt's learner (the episodes in progress
@@ -1045,7 +1177,9 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     tick = time.time()
     # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
     batch = prepare_batch(agent, acting_ms, rollout, std, args)
-    stats = update(agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng)
+    stats = update(
+        agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng, learner.loss_fn
+    )
     run.ms_trained = run.ms_trained or stats["ms_trained"]
     agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
     run.seconds["update"] += time.time() - tick
@@ -1076,9 +1210,15 @@ def train(args):
         threshold, threshold_source = fixed_threshold(args)
     else:
         threshold, threshold_source = None, "none, MS is off (--no-ms)"
+    warmup_s = None
+    if args.compile:  # before the run folder: a failed compile leaves nothing behind
+        print("--compile: warming up torch.compile on throwaway data ...", flush=True)
+        compiled, warmup_s = compile_loss(args, obs_dim, act_dim)
     run_name, run_dir = open_run(args)
     resumed_step = progress_bytes = None
     learner = make_learner(args, obs_dim, act_dim, low, high)
+    if args.compile:
+        learner.loss_fn = eager_when_dynamo_gives_up(compiled)
     run = RunState(None, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
     last_iteration = 0
     if args.resume:  # everything as resume.pt saved it; the envs start new episodes
@@ -1088,7 +1228,7 @@ def train(args):
         last_iteration, progress_bytes = state["iteration"], state["progress_bytes"]
         resumed_step = run.global_step
         run.resumed_at.append(resumed_step)
-    print(describe_start(args, num_iterations, batch_size, threshold_source, resumed_step))
+    print(describe_start(args, num_iterations, batch_size, threshold_source, resumed_step, warmup_s))
     # Each env's first episode from reset(seed + i); a resumed run starts new ones, seeded by its step too
     envs, run.next_obs = make_envs(args.env_id, args.num_envs, args.seed + run.global_step)
     writer, progress_file, progress_csv = open_logs(args, run_dir, resumed_step, progress_bytes)
@@ -1177,13 +1317,14 @@ def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted):
         time_update_s=round(run.seconds["update"], 3),
         wall_s=round(wall_s, 2),
         resumed_at_steps=run.resumed_at,
+        compiled=args.compile,
         interrupted=interrupted,
         **code_version(),
     )
     return summary
 
 
-def describe_start(args, num_iterations, batch_size, source, resumed_step=None):
+def describe_start(args, num_iterations, batch_size, source, resumed_step=None, warmup_s=None):
     """The console's first lines: the budget as Alg. 1 spends it, the std schedule, threshold_MS's source."""
     init, rate, freq, floor = std_params(args)
     steps = num_iterations * batch_size
@@ -1195,7 +1336,9 @@ def describe_start(args, num_iterations, batch_size, source, resumed_step=None):
         f"{args.env_id}, {method}, seed {args.seed}: {num_iterations} iterations x {batch_size} steps "
         f"= {steps:,} env steps{dropped}\n"
         f"std (Table 1, {args.std_preset}): {init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\n"
-        f"MS threshold: {source}" + ("" if resumed_step is None else f"\nresumed from step {resumed_step:,}")
+        f"MS threshold: {source}"
+        + ("" if warmup_s is None else f"\nupdate: compiled by torch.compile, warm-up {warmup_s:.1f} s")
+        + ("" if resumed_step is None else f"\nresumed from step {resumed_step:,}")
     )
 
 

@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import os
+import random
 import re
 import shutil
 import signal
@@ -265,10 +266,10 @@ def test_ms_dataset_gate_fifo_bound(lengths, max_pairs, threshold, seed):
     for k, length in enumerate(lengths):
         env = k % 2
         states = np.full((length, 3), k, np.float32)
-        for t in range(length):  # the other env's steps interleave, as in a rollout
-            step_states, step_actions = [np.full(3, -1, np.float32)] * 2, [np.zeros(2, np.float32)] * 2
-            step_states[env], step_actions[env] = states[t], np.full(2, k, np.float32)
-            data.record(step_states, step_actions)
+        cut = int(rng.integers(0, length + 1))  # the episode spans two rollouts: two stretches
+        data.record(env, states[:cut], np.full((cut, 2), k, np.float32))
+        data.record(1 - env, np.full((2, 3), -1, np.float32), np.zeros((2, 2), np.float32))  # still running
+        data.record(env, states[cut:], np.full((length - cut, 2), k, np.float32))
         data.current[1 - env] = ([], [])  # the other env's episode is still running
         ret = float(rng.uniform(-5, 5))
         data.end_episode(env, ret, threshold)
@@ -293,7 +294,7 @@ def test_ms_dataset_gate_fifo_bound(lengths, max_pairs, threshold, seed):
 def test_ms_dataset_drop_below():
     data = MSDataset(100, 1)
     for ret in (1.0, 5.0, 3.0):
-        data.record(np.zeros((1, 2), np.float32), np.zeros((1, 1), np.float32))
+        data.record(0, np.zeros((1, 2), np.float32), np.zeros((1, 1), np.float32))
         data.end_episode(0, ret, -math.inf)
     data.drop_below(3.0)
     assert [e[0] for e in data.episodes] == [5.0, 3.0] and len(data) == 2
@@ -954,8 +955,7 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     above = states[:, :1] > np.median(states[:, 0])
     targets = np.where(above, 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
     data = MSDataset(10_000, 1)
-    for state, target in zip(states, targets.astype(np.float32)):  # one env, one long episode
-        data.record(state[None], target[None])
+    data.record(0, states, targets.astype(np.float32))  # one env, one long episode
     data.end_episode(0, 1.0, 0.0)
     assert len(data) == len(states)
     optimizer = torch.optim.Adam(list(agent.parameters()) + list(ms.parameters()), lr=3e-3, eps=1e-5)
@@ -1102,8 +1102,7 @@ def test_gradient_clipping_bounds_every_step_of_agent_and_ms(learning_rollout):
     agent, args = copy.deepcopy(agent), dataclasses.replace(args, max_grad_norm=1e-3, update_epochs=2)
     ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
     data = MSDataset(1000, 1)
-    for state in r.obs[:100, 0]:
-        data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
+    data.record(0, r.obs[:100, 0], np.full((100, agent.act_dim), 0.5, np.float32))
     data.end_episode(0, 1.0, 0.0)
     optimizer = RecordingAdam(agent.parameters(), ms.parameters(), lr=args.learning_rate)
     b = prepare_batch(agent, None, r, 0.5, args)
@@ -1910,3 +1909,114 @@ def test_eval_only_tests_into_a_new_folder_and_replaces_a_record_only_with_overw
     assert (checkpoint.parent / "eval.json").read_text() == record
     ppo_ms.main([*beside, "--eval-seed", "7", "--overwrite"])
     assert json.loads((checkpoint.parent / "eval.json").read_text())["eval_seed"] == 7
+
+
+# ----------------------------------------------------------------------------- --compile
+def compiled_loss(args):
+    compiled, warmup_s = ppo_ms.compile_loss(args, 11, 3)
+    assert warmup_s > 0
+    return compiled
+
+
+def test_one_compiled_update_gives_the_eager_weights_within_float32_rounding(learning_rollout):
+    """The same update() from the same state (agent, MS, Adam, Dataset_MS, generators), eager and
+    compiled: every weight of agent and MS within 1e-6 of eager's (float32 rounding: a weight near 1 has
+    an ulp of 1.2e-7), where the update moves a weight by up to about 1e-2; eager's rerun is bit-equal."""
+    agent, r, args = learning_rollout
+    ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
+    data = MSDataset(1000, 1)
+    data.record(0, r.obs[:100, 0], np.full((100, agent.act_dim), 0.5, np.float32))
+    data.end_episode(0, 1.0, 0.0)
+    weights = {}
+    for mode in ("eager", "compiled", "eager again"):
+        net, ms_net = copy.deepcopy(agent), copy.deepcopy(ms)
+        mode_args = dataclasses.replace(args, compile=mode == "compiled")
+        loss_fn = compiled_loss(mode_args) if mode == "compiled" else ppo_ms.minibatch_loss
+        optimizer = torch.optim.Adam(
+            [*net.parameters(), *ms_net.parameters()], lr=args.learning_rate, eps=1e-5
+        )
+        b = prepare_batch(net, None, r, 0.5, mode_args)
+        torch.manual_seed(0)
+        stats = update(
+            net, ms_net, optimizer, b, data, 0.5, mode_args, torch.Generator().manual_seed(1), loss_fn
+        )
+        assert stats["ms_trained"]
+        weights[mode] = torch.cat([p.detach().flatten() for p in [*net.parameters(), *ms_net.parameters()]])
+    before = torch.cat([p.detach().flatten() for p in [*agent.parameters(), *ms.parameters()]])
+    moved = (weights["eager"] - before).abs().max().item()
+    gap = (weights["compiled"] - weights["eager"]).abs().max().item()
+    assert torch.equal(weights["eager"], weights["eager again"])
+    assert moved > 1e-3 and gap < 1e-6, (moved, gap)  # measured: moved 1.4e-2, gap 6e-8
+
+
+def test_compiled_runs_of_one_seed_are_the_same_run_and_a_resumed_one_compiles_again(
+    tmp_path, monkeypatch, capsys
+):
+    """Two --compile runs of one seed: the same progress.csv (but sps) and weights, agent and MS; the
+    start lines give the warm-up; a compiled run stopped and resumed compiles again and ends complete."""
+    runs = []
+    for name in ("a", "b"):
+        ppo_ms.train(tiny_args(tmp_path, run_name=name, ms_threshold=-1e9, compile=True))
+        out = capsys.readouterr().out
+        assert re.search(r"update: compiled by torch.compile, warm-up [0-9.]+ s", out), out
+        rows = [{k: v for k, v in row.items() if k != "sps"} for row in load_progress(tmp_path / name)]
+        runs.append((rows, load_ckpt(tmp_path / name)))
+    (rows_a, ckpt_a), (rows_b, ckpt_b) = runs
+    assert rows_a == rows_b and rows_a[-1]["ms_active"] == "1"
+    assert equal_states(ckpt_a["agent"], ckpt_b["agent"]) and equal_states(ckpt_a["ms"], ckpt_b["ms"])
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["compiled"] is True
+    interrupted_run(tmp_path / "resumed", monkeypatch, compile=True)
+    capsys.readouterr()
+    ppo_ms.main(["--resume", str(tmp_path / "resumed" / "run"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert "warm-up" in out and "resumed from step 384" in out
+    assert [int(r["global_step"]) for r in load_progress(tmp_path / "resumed" / "run")] == [
+        128 * k for k in range(1, 9)
+    ]
+    assert "_orig_mod" not in str(load_ckpt(tmp_path / "resumed" / "run").keys())
+
+
+def test_the_warm_up_leaves_the_generators_alone_and_a_fallback_says_so(capsys):
+    """compile_loss draws nothing from the run's generators; past dynamo's recompile limit the loss goes
+    on eager, said in one line, and gives eager's values."""
+    torch._dynamo.reset()  # no graph of the tests before: the one with MS must be a recompile
+    states = (random.getstate(), np.random.get_state()[1].copy(), torch.get_rng_state())
+    compiled = compiled_loss(Args(env_id="Hopper-v4", compile=True, ms=False))
+    assert states[0] == random.getstate() and np.array_equal(states[1], np.random.get_state()[1])
+    assert torch.equal(states[2], torch.get_rng_state())
+    loss_fn = ppo_ms.eager_when_dynamo_gives_up(compiled)
+    agent, ms = Agent(11, 3), make_mlp(11, 3, 0.01, True)
+    b = {k: torch.randn(2048) for k in ("advantages", "behavior_lp", "values", "returns")}
+    b.update(nobs=torch.randn(2048, 11), actions=torch.randn(2048, 3))
+    inputs = (agent, ms, b, torch.arange(64), torch.randn(500, 11), torch.randn(500, 3), torch.arange(64))
+    args = Args(env_id="Hopper-v4", compile=True)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(torch._dynamo.config, "recompile_limit", 1)  # the graph with MS would be the second
+        loss = loss_fn(*inputs, torch.tensor(0.5), args)[0]
+    assert capsys.readouterr().err.count("warning: --compile gave up") == 1
+    assert torch.equal(loss, ppo_ms.minibatch_loss(*inputs, torch.tensor(0.5), args)[0])
+
+
+def test_compile_without_a_cxx_compiler_is_one_error_line_and_leaves_no_folder(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CXX": str(tmp_path / "no-such-g++")}
+    env["TORCHINDUCTOR_FORCE_DISABLE_CACHES"] = "1"  # a cached kernel would need no compiler
+    flags = [
+        "--compile",
+        "--total-timesteps",
+        "2048",
+        "--output-dir",
+        str(tmp_path / "runs"),
+        "--no-progress",
+    ]
+    done = subprocess.run(
+        [sys.executable, os.path.join(HERE, "ppo_ms.py"), *flags],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert done.returncode == 2 and len(errors) == 1 and "Traceback" not in done.stderr
+    assert "--compile failed" in errors[0] and "works without --compile" in errors[0]
+    assert not (tmp_path / "runs").exists()

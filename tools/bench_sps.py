@@ -1,30 +1,39 @@
-"""Throughput of ppo_ms.py against the env's own stepping speed and against plain PPO.
+"""Where a run's time goes: ppo_ms.py's throughput against the env's own step rate, PPO against PPO_MS,
+eager against --compile, and (with --baseline) against another checkout of ppo_ms.py.
 
-    OMP_NUM_THREADS=1 python tools/bench_sps.py [--envs Hopper-v4 HalfCheetah-v4] [--repeats 3]
+    OMP_NUM_THREADS=1 python tools/bench_sps.py [--envs Hopper-v4] [--repeats 3] [--baseline ../old_checkout]
 
-For each env, alternating the configurations in every repeat (median and spread reported):
-  raw     the env stepped with random actions through the trainer's own step_envs (the ceiling);
-  ppo     `--no-ms` training at CleanRL's shape (1 env, 2048 steps, 10 epochs, 32 minibatches);
-  ppo_ms  PPO_MS with `--ms-threshold -1e9`: Dataset_MS fills in the first iteration, MS is
-          trained after it and draws actions from the second on.
-Training is timed over iterations 2-4: a run of 4 iterations minus the same run (same seed, so the
-same first iteration) stopped after 1, which leaves out start-up and warm-up.
+Configurations, each at CleanRL's shape (1 env, 2048 steps, 10 epochs, 32 minibatches):
+  raw              the env stepped with random actions through the trainer's own step_envs (the ceiling);
+  ppo, ppo_ms      `--no-ms`, and PPO_MS with `--ms-threshold -1e9` (Dataset_MS fills in the first
+                   iteration, MS trains after it and draws actions from the second on), eager;
+  ppo/ppo_ms +compile  the same with --compile;
+  base ppo/ppo_ms  the eager two with the ppo_ms.py of --baseline, run as its own processes.
+Each training figure is steady state: a run of N iterations minus the same run (same seed, so the same
+first iterations) stopped after 2, each in its own process, from the trainer's own rollout and update
+timers. That cancels start-up, the first iteration and, with --compile, the warm-up and any recompile
+of the first two iterations; the warm-up is reported apart. Every repeat runs every configuration, in
+alternating order, so drift is no bias; the median and the range over repeats are reported.
 """
 
 import argparse
-import contextlib
-import io
+import json
 import os
+import re
+import subprocess
 import sys
 import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
-import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # ppo_ms.py
+HERE = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(HERE))  # ppo_ms.py
 import ppo_ms  # noqa: E402
+
+STEPS, EPOCHS, MINIBATCHES = 2048, 10, 32  # CleanRL's shape, ppo_ms.py's defaults
 
 
 def raw_sps(env_id, steps, warmup=2048):
@@ -39,82 +48,118 @@ def raw_sps(env_id, steps, warmup=2048):
     return steps / (time.perf_counter() - start)
 
 
-def train_times(env_id, iterations, threads, **flags):
+def trained(trainer, env_id, iterations, threads, flags):
+    """(rollout s, update s, warm-up s or None) of one run in its own process."""
     with tempfile.TemporaryDirectory() as tmp:
-        args = ppo_ms.Args(
-            env_id=env_id,
-            total_timesteps=2048 * iterations,
-            progress=False,
-            eval_episodes=0,
-            output_dir=tmp,
-            run_name="bench",
-            torch_threads=threads,
-            **flags,
-        )
-        with contextlib.redirect_stdout(io.StringIO()):  # the trainer's own summary line
-            s = ppo_ms.train(args)
-    return s["time_rollout_s"], s["time_update_s"]
+        command = [sys.executable, str(Path(trainer, "ppo_ms.py")), "--env-id", env_id, *flags]
+        command += ["--total-timesteps", str(STEPS * iterations), "--no-progress", "--eval-episodes", "0"]
+        command += ["--output-dir", tmp, "--run-name", "bench", "--torch-threads", str(threads)]
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONWARNINGS": "ignore"}
+        done = subprocess.run(command, capture_output=True, text=True, env=env)
+        if done.returncode:
+            raise SystemExit(f"{' '.join(command)} failed:\n{done.stderr[-2000:]}")
+        s = json.loads(Path(tmp, "bench", "summary.json").read_text())
+    warmup = re.search(r"warm-up ([0-9.]+) s", done.stdout)
+    return s["time_rollout_s"], s["time_update_s"], float(warmup.group(1)) if warmup else None
 
 
-def timed_config(env_id, threads, **flags):
-    """(SPS, rollout s, update s) over iterations 2-4."""
-    r1, u1 = train_times(env_id, 1, threads, **flags)
-    r4, u4 = train_times(env_id, 4, threads, **flags)
-    rollout, update = r4 - r1, u4 - u1
-    return 3 * 2048 / (rollout + update), rollout, update
+def steady_state(trainer, env_id, iterations, threads, flags):
+    """Iterations 3..N: {sps, rollout_us, update_us (a step), minibatch_us, warmup_s}."""
+    r2, u2, _ = trained(trainer, env_id, 2, threads, flags)
+    rn, un, warmup = trained(trainer, env_id, iterations, threads, flags)
+    steps = STEPS * (iterations - 2)
+    rollout, update = rn - r2, un - u2
+    return {
+        "sps": steps / (rollout + update),
+        "rollout_us": rollout / steps * 1e6,
+        "update_us": update / steps * 1e6,
+        "minibatch_us": update / ((iterations - 2) * EPOCHS * MINIBATCHES) * 1e6,
+        "warmup_s": warmup,
+    }
 
 
 def main():
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--envs", nargs="+", default=["Hopper-v4", "HalfCheetah-v4"])
+    parser.add_argument("--envs", nargs="+", default=["Hopper-v4"])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--iterations", type=int, default=8, help="N: each figure is a run of N minus one of 2"
+    )
     parser.add_argument("--torch-threads", type=int, default=1)
+    parser.add_argument("--baseline", help="a folder holding another ppo_ms.py, timed eager beside this one")
+    parser.add_argument("--no-compile", action="store_true", help="leave out the --compile configurations")
     a = parser.parse_args()
+    if a.baseline and not Path(a.baseline, "ppo_ms.py").is_file():
+        parser.error(f"--baseline {a.baseline} holds no ppo_ms.py")
+    if a.iterations < 3:
+        parser.error("--iterations must be at least 3")
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # gymnasium: "v4 is out of date"
-    torch.set_num_threads(a.torch_threads)
-    configs = {
-        "raw": lambda env: (raw_sps(env, 3 * 2048), None, None),
-        "ppo": lambda env: timed_config(env, a.torch_threads, ms=False),
-        "ppo_ms": lambda env: timed_config(env, a.torch_threads, ms=True, ms_threshold=-1e9),
-    }
+    ms_flags = ["--ms-threshold", "-1e9"]
+    configs = {"ppo": (HERE, ["--no-ms"]), "ppo_ms": (HERE, ms_flags)}
+    if not a.no_compile:
+        configs.update(
+            {
+                "ppo +compile": (HERE, ["--no-ms", "--compile"]),
+                "ppo_ms +compile": (HERE, ms_flags + ["--compile"]),
+            }
+        )
+    if a.baseline:
+        configs.update({"base ppo": (a.baseline, ["--no-ms"]), "base ppo_ms": (a.baseline, ms_flags)})
     results = {}
     for rep in range(a.repeats):
         for env in a.envs:
-            # alternate, so drift is no bias
-            order = list(configs) if rep % 2 == 0 else list(reversed(configs))
+            results.setdefault((env, "raw"), []).append({"sps": raw_sps(env, 3 * STEPS)})
+            order = list(configs) if rep % 2 == 0 else list(reversed(configs))  # alternate: drift is no bias
             for name in order:
-                results.setdefault((env, name), []).append(configs[name](env))
+                trainer, flags = configs[name]
+                results.setdefault((env, name), []).append(
+                    steady_state(trainer, env, a.iterations, a.torch_threads, flags)
+                )
+                sps = results[(env, name)][-1]["sps"]
+                print(f"repeat {rep + 1}/{a.repeats} {env} {name}: {sps:.0f} steps/s", file=sys.stderr)
 
-    def med(env, name, k):
-        return float(np.median([r[k] for r in results[(env, name)]]))
+    def med(env, name, key):
+        return float(np.median([r[key] for r in results[(env, name)]]))
 
-    def spread(env, name):
-        return min(r[0] for r in results[(env, name)]), max(r[0] for r in results[(env, name)])
-
-    print(f"\nsteps/s, median of {a.repeats} repeats [min-max]; torch threads {a.torch_threads}")
-    print(f"{'env':<16}{'raw env':>22}{'ppo (--no-ms)':>22}{'ppo_ms (MS on)':>22}{'ppo/raw':>9}{'ms/ppo':>8}")
+    machine = f"{os.cpu_count()} cores, {ppo_ms.machine()['cpu']}"
+    print(f"\n{time.strftime('%Y-%m-%d')}, {machine}; torch threads {a.torch_threads}")
+    print(
+        f"median of {a.repeats} repeats, steady state over iterations 3-{a.iterations}: env steps per second,"
+    )
+    print("and microseconds per env step (rollout, update) and per minibatch step")
+    header = f"{'env':<16}{'configuration':<17}{'steps/s [range]':>22}{'of raw':>8}"
+    print(header + f"{'rollout us':>12}{'update us':>11}{'minibatch us':>14}{'warm-up s':>11}")
     for env in a.envs:
-        cells = [f"{med(env, n, 0):7.0f} [{spread(env, n)[0]:.0f}-{spread(env, n)[1]:.0f}]" for n in configs]
-        print(
-            f"{env:<16}"
-            + "".join(f"{c:>22}" for c in cells)
-            + f"{med(env, 'ppo', 0) / med(env, 'raw', 0):>9.1%}"
-            + f"{med(env, 'ppo_ms', 0) / med(env, 'ppo', 0):>8.2f}"
-        )
-    print("\ntime split over iterations 2-4, seconds (median): rollout / update; MS's cost is the difference")
-    for env in a.envs:
-        ppo_r, ppo_u, ms_r, ms_u = (
-            med(env, "ppo", 1),
-            med(env, "ppo", 2),
-            med(env, "ppo_ms", 1),
-            med(env, "ppo_ms", 2),
-        )
-        print(
-            f"{env:<16} ppo {ppo_r:.2f} / {ppo_u:.2f}   ppo_ms {ms_r:.2f} / {ms_u:.2f}   "
-            f"MS adds {ms_r - ppo_r:+.2f} s rollout, {ms_u - ppo_u:+.2f} s update"
-        )
+        for name in ["raw", *configs]:
+            runs = results[(env, name)]
+            sps = [r["sps"] for r in runs]
+            cells = f"{med(env, name, 'sps'):7.0f} [{min(sps):.0f}-{max(sps):.0f}]"
+            line = f"{env:<16}{name:<17}{cells:>22}{med(env, name, 'sps') / med(env, 'raw', 'sps'):>8.1%}"
+            if name != "raw":
+                line += f"{med(env, name, 'rollout_us'):>12.0f}{med(env, name, 'update_us'):>11.0f}"
+                line += f"{med(env, name, 'minibatch_us'):>14.0f}"
+                warmups = [r["warmup_s"] for r in runs if r["warmup_s"] is not None]
+                line += f"{np.median(warmups):>11.1f}" if warmups else f"{'':>11}"
+            print(line)
+        print("ratios of the medians:")
+        pairs = [
+            ("ppo_ms", "ppo"),
+            ("ppo +compile", "ppo"),
+            ("ppo_ms +compile", "ppo_ms"),
+            ("ppo_ms +compile", "ppo +compile"),
+        ]
+        pairs += [
+            ("ppo", "base ppo"),
+            ("ppo_ms", "base ppo_ms"),
+            ("ppo +compile", "base ppo"),
+            ("ppo_ms +compile", "base ppo_ms"),
+        ]
+        for x, y in pairs:
+            if x in configs and y in configs:
+                print(f"  {x} / {y}: {med(env, x, 'sps') / med(env, y, 'sps'):.2f}x the steps per second")
+    print("\nminibatch us: the update's time over its minibatch steps (the batch's preparation included)")
 
 
 if __name__ == "__main__":

@@ -30,12 +30,12 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository, one level up
-LOSS = "loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss"
+LOSS = "loss = pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss"
 V_LOSS = 'new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss'
 PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()'
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
-MS_LOSS = "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
+MS_LOSS = "ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
 PPO_VALUES = '    x = values_of(groups, (env, "ppo", preset), unit_score)'
 # {file: [(what the bug is, a line of the file, what it becomes)]}
 MUTANTS = {
@@ -76,17 +76,17 @@ MUTANTS = {
         (
             "Eq. 4.1: MS's targets shuffled",
             MS_LOSS,
-            "ms_loss = ((ms(ms_nstates[ms_idx]) - ms_actions[ms_idx.flip(0)]) ** 2).mean()",
+            "ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx.flip(0)]) ** 2).mean()",
         ),
         (
             "Eq. 4.1: MS's target sign flipped",
             MS_LOSS,
-            "ms_loss = ((ms(ms_nstates[ms_idx]) + ms_actions[ms_idx]) ** 2).mean()",
+            "ms_loss = ((ms(ms_states[ms_idx]) + ms_actions[ms_idx]) ** 2).mean()",
         ),
         (
             "Dataset_MS stores unclipped actions",
-            "ms_dataset.record(run.next_obs, policy_action)",
-            "ms_dataset.record(run.next_obs, action)",
+            "np.minimum(np.maximum(r.actions[stretch, i], -1.0), 1.0))",
+            "r.actions[stretch, i])",
         ),
         ("Dataset_MS gate inverted", "if episode_return < threshold or", "if episode_return > threshold or"),
         ("Dataset_MS ignores its bound", "while self.num_pairs > self.max_pairs:", "while False:"),
@@ -180,12 +180,12 @@ MUTANTS = {
         (
             "gradient ascent on the clipped objective",
             LOSS,
-            "loss = -pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss",
+            "loss = -pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss",
         ),
         (
             "the value loss's sign flipped",
             LOSS,
-            "loss = pg_loss - args.ent_coef * entropy - args.vf_coef * v_loss",
+            "loss = pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) - args.vf_coef * v_loss",
         ),
         (
             "the critic trained towards the advantages",
@@ -209,11 +209,12 @@ MUTANTS = {
             PENALTY,
             'loss = loss - args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()',
         ),
-        ("no gradient clipping", "nn.utils.clip_grad_norm_(net.parameters(), args.max_grad_norm)", "pass"),
+        ("no gradient clipping", "clip_grad_norms_(param_lists, args.max_grad_norm)", "pass"),
+        ("MS's gradient not clipped", "param_lists.append(list(ms.parameters()))", "pass"),
         (
-            "MS's gradient not clipped",
-            "nets = (agent, ms) if train_ms else (agent,)",
-            "nets = (agent,)",
+            "one norm over agent and MS together",
+            "norms[start : start + len(net_grads)]",
+            "norms",
         ),
         ("norm_adv ignored", "if args.norm_adv:", "if False:"),
         # exact values
