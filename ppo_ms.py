@@ -57,72 +57,6 @@ MS_SEED_OFFSET = 1_000_003  # MS's own generator is seeded with seed + this (det
 TRACKING_CAMERA = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Swimmer", "Walker2d")  # MuJoCo's "track"
 
 
-@dataclass
-class Args:
-    # --- the run
-    exp_name: str = "ppo_ms"  # the name of this experiment, part of the default run name
-    seed: int = 1  # seed of torch, numpy and the envs; MS uses its own generator seeded from it
-    torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
-    compile: bool = (
-        False  # torch.compile the update's minibatch loss (faster once warm; needs a C++ compiler)
-    )
-    output_dir: str = "runs"  # folder holding the run folders
-    run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
-    progress: bool = True  # show a progress bar
-    resume: str | None = None  # a run folder: continue its run from its resume.pt, with its own flags
-    save_every: int = 100  # iterations between resume.pt snapshots (also written at Ctrl-C or SIGTERM)
-    env_id: str | None = None  # gymnasium id, Box actions; None: Hopper-v4 (--eval-only: the saved env)
-    # --- PPO (CleanRL's defaults where the paper is silent)
-    total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (spent in whole rollouts)
-    learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
-    num_envs: int = 1  # parallel envs
-    num_steps: int = 2048  # steps per env per rollout
-    anneal_lr: bool = True  # anneal the learning rate linearly to 0
-    gamma: float = 0.99  # discount factor
-    gae_lambda: float = 0.95  # GAE lambda (1.0 gives Monte-Carlo returns minus the value)
-    num_minibatches: int = 32  # minibatches per epoch
-    update_epochs: int = 10  # epochs K per update
-    norm_adv: bool = True  # normalise advantages per minibatch
-    clip_coef: float = 0.2  # PPO clip epsilon (Eq. 3.2, 4.4)
-    clip_vloss: bool = True  # clip the value loss as CleanRL does
-    ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)
-    vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4), on 0.5 * MSE: an effective 0.25 (detail 2)
-    max_grad_norm: float = 0.5  # gradient-norm clip of the agent and of MS
-    target_kl: float | None = None  # stop the epochs early past this approximate KL; None: never
-    norm_obs: bool = True  # normalise observations by running statistics kept inside the model
-    norm_reward: bool = True  # scale rewards by the running std of the discounted return
-    # --- the fixed std of Table 1
-    std_preset: Literal["standard", "greedy"] = "standard"  # std schedule of Table 1
-    std_init: float | None = None  # initial std; None: the preset's
-    std_decay_rate: float | None = None  # std decrement per decay period; None: the preset's
-    std_decay_freq: int | None = None  # env steps per decay period; None: the preset's
-    std_min: float | None = None  # minimum std; None: the preset's
-    # --- Model-Support
-    ms: bool = True  # use Model-Support (--no-ms is plain PPO)
-    ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
-    ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
-    ms_threshold: float | None = None  # absolute threshold_MS, which wins over every other source
-    ppo_best_return: str | None = None  # Eq. 5.1's PPO best: number or PPO run folder; None: the table
-    ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far
-    ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
-    behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawer's
-    penalty_coef: float = 0.0  # weight of Eq. 4.5's penalty in the loss (0: logged only)
-    # --- the test (Sec. 7) and the saved agent
-    eval_episodes: int = 10  # test episodes after training (the paper uses 500; 0: no test)
-    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7; none: the clean test, eval_clean.*
-    eval_seed: int = 12345  # seed of the test's envs and noise
-    eval_only: bool = False  # only test the agent of --checkpoint
-    checkpoint: str | None = None  # agent.pt, or its run folder, to test with --eval-only
-    overwrite: bool = False  # replace a run's records, or a test record (eval*.json), that exists already
-    save_best: bool = False  # also keep agent_best.pt, the agent at its best 10-episode training return
-    capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
-    video_episodes: int = 3  # how many of the test's episodes --capture-video records
-
-
-class UsageError(Exception):
-    """Bad input: main() prints `error: <message>` and exits with code 2."""
-
-
 # ----------------------------------------------------------------------------- the maths
 def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
     """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps."""
@@ -157,7 +91,9 @@ def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
     ms_lp = gaussian_logprob(action, ms_mean, std)
     if mode == "selected":
         return torch.where(use_agent, agent_lp, ms_lp)
-    log_p = math.log(p) if p > 0 else -math.inf  # p = 0 or 1: one of the two terms drops out
+    # log(p e^agent_lp + (1 - p) e^ms_lp) as a logsumexp of the two logs: the densities themselves underflow.
+    # At p = 1 (or 0) the weight log(1 - p) (or log p) is -inf: that term adds e^-inf = 0 and drops out
+    log_p = math.log(p) if p > 0 else -math.inf
     log_1mp = math.log1p(-p) if p < 1 else -math.inf
     return torch.logsumexp(torch.stack([agent_lp + log_p, ms_lp + log_1mp]), dim=0)
 
@@ -179,7 +115,8 @@ def ratio_stats(log_ratio, ms_drawn, clip_coef):
 
 
 def value_loss(new_value, old_value, returns, clip_coef, clip):
-    """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does."""
+    """Eq. 3.5 as 0.5 * mean squared error, clipped around the old value as CleanRL does. With vf_coef's 0.5
+    on top, the plain MSE's weight is 0.25, CleanRL's (detail 2)."""
     loss = (new_value - returns) ** 2
     if clip:
         clipped = old_value + (new_value - old_value).clamp(-clip_coef, clip_coef)
@@ -193,7 +130,9 @@ def penalty(actor_mean, actions, behavior_mean):
 
 
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
-    """GAE over [T, N] arrays; next_values[t] is V of the state step t reached, dones[t] cuts the sum."""
+    """GAE over [T, N] arrays. next_values[t] is V of the state step t reached: the caller (prepare_batch)
+    sets it to 0 where that state is terminal, to V(final state) where a time limit cut. dones[t] cuts the
+    sum."""
     advantages = np.zeros_like(rewards)
     last = np.zeros_like(rewards[0])
     for t in reversed(range(len(rewards))):
@@ -207,9 +146,13 @@ def perturb_state(state, rng, noise):
     """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
     if noise == "none":
         return state
+    # Both are drawn, whichever is kept: each step draws the same numbers, whatever it picks
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
-    use_add = rng.random((len(state), 1)) < 0.5 if noise == "mixed" else noise == "add"
+    if noise == "mixed":
+        use_add = rng.random((len(state), 1)) < 0.5
+    else:
+        use_add = noise == "add"
     return np.where(use_add, added, multiplied)
 
 
@@ -230,11 +173,14 @@ class ObsNormalizer(nn.Module):
         self.enabled = enabled
         self.register_buffer("mean", torch.zeros(obs_dim))
         self.register_buffer("var", torch.ones(obs_dim))
-        self.register_buffer("count", torch.tensor(1e-4))
+        self.register_buffer("count", torch.tensor(1e-4))  # as CleanRL's: the first batch all but replaces it
 
     def update(self, raw_obs):
-        batch_moments = raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs)
-        self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, *batch_moments)
+        batch = raw_obs.mean(0), raw_obs.var(0, unbiased=False), len(raw_obs)
+        mean, var, count = merge_moments(self.mean, self.var, self.count, *batch)
+        self.mean = mean  # assigning a tensor to a registered buffer's name replaces the buffer
+        self.var = var
+        self.count = count
 
     def forward(self, raw_obs):
         if not self.enabled:
@@ -309,24 +255,20 @@ class MSDataset:
     def __len__(self):
         return self.num_pairs
 
-    def record(self, env_index, states, actions):
-        """Consecutive steps of env `env_index`'s episode: the states acted on and the actions taken, as
-        [steps, dim] arrays (recorded once per rollout: a rollout's stretch of each episode)."""
-        ep_states, ep_actions = self.current[env_index]
-        ep_states.append(states)
-        ep_actions.append(actions)
+    def record(self, states, actions):
+        """One step of every env: the states acted on and the actions taken (not modified later)."""
+        for (ep_states, ep_actions), state, action in zip(self.current, states, actions):
+            ep_states.append(state)
+            ep_actions.append(action)
 
     def end_episode(self, env_index, episode_return, threshold):
         """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
         states, actions = self.current[env_index]
         self.current[env_index] = ([], [])
-        length = sum(len(stretch) for stretch in states)
-        if episode_return < threshold or length > self.max_pairs:
+        if episode_return < threshold or len(states) > self.max_pairs:
             return
-        states = np.concatenate(states).astype(np.float32, copy=False)
-        actions = np.concatenate(actions).astype(np.float32, copy=False)
-        self.episodes.append((episode_return, states, actions))
-        self.num_pairs += length
+        self.episodes.append((episode_return, np.array(states, np.float32), np.array(actions, np.float32)))
+        self.num_pairs += len(states)
         while self.num_pairs > self.max_pairs:
             self.num_pairs -= len(self.episodes.popleft()[1])
 
@@ -341,7 +283,7 @@ class MSDataset:
         return torch.from_numpy(states), torch.from_numpy(actions)
 
 
-# ----------------------------------------------------------------------------- envs, checks and files
+# ----------------------------------------------------------------------------- envs
 def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
     first_obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
@@ -393,289 +335,6 @@ def std_params(args):
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
     preset = STD_PRESETS[args.std_preset]
     return tuple(p if g is None else g for g, p in zip(given, preset))
-
-
-def spaces_of(env_id):
-    """(obs_dim, act_dim, low, high) of a Box-action env, or a UsageError."""
-    try:
-        env = gym.make(env_id)
-    except Exception as e:  # gymnasium raises several types for ids and missing extras
-        raise UsageError(
-            f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4"
-        ) from None
-    warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)  # gymnasium's v4 warning: once
-    act, obs = env.action_space, env.observation_space
-    env.close()
-    if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
-        raise UsageError(
-            f"{env_id} has action space {act} and observation space {obs}; "
-            "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)"
-        )
-    low = act.low.astype(np.float64)
-    high = act.high.astype(np.float64)
-    if np.all(low == -1.0) and np.all(high == 1.0):  # the policy's own [-1, 1]: no rescaling
-        return obs.shape[0], act.shape[0], None, None
-    return obs.shape[0], act.shape[0], low, high
-
-
-# Each float flag must be finite; these flags must also lie in their interval (low, high, closed_low,
-# closed_high): a closed end is allowed, an open one is not
-POSITIVE_FLAGS = (
-    "total_timesteps num_envs num_steps num_minibatches update_epochs ms_dataset_size torch_threads "
-    "video_episodes save_every learning_rate clip_coef max_grad_norm target_kl"
-).split()
-INTERVALS = {
-    "gamma": (0.0, 1.0, False, True),
-    "gae_lambda": (0.0, 1.0, True, True),
-    "ms_p": (0.0, 1.0, True, True),
-    "ms_threshold_factor": (0.0, 1.0, True, False),
-    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], (0.0, math.inf, True, False)),
-    **dict.fromkeys(POSITIVE_FLAGS, (0.0, math.inf, False, False)),
-}
-
-
-def check_args(args):
-    for f in fields(args):
-        value = getattr(args, f.name)
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise UsageError(f"{flag} must be a finite number, got {value}")
-        if f.name not in INTERVALS or value is None:
-            continue
-        low, high, closed_low, closed_high = INTERVALS[f.name]
-        above_low = low <= value if closed_low else low < value
-        below_high = value <= high if closed_high else value < high
-        if not (above_low and below_high):
-            interval = f"{'[' if closed_low else '('}{low:g}, {high:g}{']' if closed_high else ')'}"
-            raise UsageError(f"{flag} must lie in {interval}, got {value}")
-    std_init, decay_rate, decay_freq, std_min = std_params(args)
-    if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
-        raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
-    if (args.num_envs * args.num_steps) % args.num_minibatches:
-        raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide num_envs * num_steps")
-    if args.eval_only and not (args.checkpoint and args.eval_episodes):
-        raise UsageError("--eval-only needs --checkpoint PATH/agent.pt and a positive --eval-episodes")
-    if args.resume and args.eval_only:
-        raise UsageError("--resume continues a training run; --eval-only tests an agent: pass one of them")
-    if args.checkpoint and not args.eval_only:
-        raise UsageError("--checkpoint is read only with --eval-only (training always starts from scratch)")
-    if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
-        raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
-
-
-def fixed_threshold(args):
-    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode. Eq. 5.1's PPO
-    best: --ppo-best-return (a number, or a PPO run's folder or summary.json), else the built-in table."""
-    factor, given = args.ms_threshold_factor, args.ppo_best_return
-    if args.ms_threshold is not None:
-        return args.ms_threshold, f"{args.ms_threshold:g} (--ms-threshold)"
-    if args.ms_threshold_mode == "dynamic":
-        return None, f"dynamic, Eq. 5.1 with factor {factor:g} on this run's best episode so far"
-    best, source = REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
-    if given is not None:
-        path = os.path.join(given, "summary.json") if os.path.isdir(given) else given
-        try:
-            if os.path.exists(path):
-                best, source = float(json.loads(Path(path).read_text())["best_return"]), path
-            else:
-                best, source = float(given), "--ppo-best-return"
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise UsageError(
-                f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
-                f"with a best_return ({type(e).__name__})"
-            ) from None
-    if not math.isfinite(best):
-        raise UsageError(
-            f"no finite PPO best return for {args.env_id} from {source}: add --ppo-best-return R or a PPO "
-            "run's folder, --ms-threshold T, --ms-threshold-mode dynamic or --no-ms"
-        )
-    threshold = threshold_ms(best, factor)
-    return threshold, f"{threshold:.1f}, Eq. 5.1 with factor {factor:g} on PPO's best {best:g} ({source})"
-
-
-def code_version():
-    """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
-    commit = None
-    if shutil.which("git"):
-        here = os.path.dirname(os.path.abspath(__file__))
-        git = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True)
-        commit = git.stdout.strip() or None
-    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
-
-
-def machine():
-    """The CPU, OS and library versions a record was made on: floats differ from one machine to another."""
-    from importlib.metadata import version
-
-    cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):  # Linux names the model here; platform does not
-        models = [
-            line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")
-        ]
-        cpu = models[0].split(":", 1)[1].strip() if models else cpu
-    packages = ("torch", "numpy", "gymnasium", "mujoco", "box2d")
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "os": platform.platform(),
-        "python": platform.python_version(),
-        **{name: version(name) for name in packages},
-        "torch_threads": torch.get_num_threads(),
-    }
-
-
-def atomic_save(write, path):
-    """Write to a temporary file, then rename: a crash never leaves half a file."""
-    write(f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)
-
-
-def save_json(obj, path):
-    text = json.dumps(obj, indent=2)
-    atomic_save(lambda tmp: Path(tmp).write_text(text), path)
-
-
-def save_agent(path, agent, ms, args):
-    ckpt = {
-        "agent": agent.state_dict(),
-        "args": asdict(args),
-        "obs_dim": agent.obs_dim,
-        "act_dim": agent.act_dim,
-        "low": None if agent.low is None else agent.low.tolist(),
-        "high": None if agent.high is None else agent.high.tolist(),
-    }
-    if ms is not None:
-        ckpt["ms"] = ms.state_dict()
-    ckpt.update(code_version())
-    atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
-
-
-def load_agent(path):
-    """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        low, high = (None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high"))
-        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high)
-        agent.load_state_dict(ckpt["agent"])
-    except Exception as e:  # torch's own message runs to hundreds of characters: its type says enough
-        raise UsageError(f"cannot load {path!r}: not an agent.pt of ppo_ms.py ({type(e).__name__})") from None
-    return agent.eval(), ckpt
-
-
-# ----------------------------------------------------------------------------- noisy testing (Sec. 7)
-def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episodes=0):
-    """Sec. 7: the agent (MS dropped) acts on noisy states; episode k starts from reset(seed + k) and
-    is filmed to video_dir when k < video_episodes (detail 12). Returns (returns, lengths)."""
-    rng = np.random.default_rng(seed)
-    render = {"render_mode": "rgb_array"} if video_dir else {}
-    if video_dir and env_id.split("-")[0] in TRACKING_CAMERA:
-        render["camera_name"] = "track"
-    env = gym.make(env_id, **render)
-    returns, lengths = [], []
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed + k)
-        frames = []
-        episode_return = 0.0
-        episode_length = 0
-        done = False
-        while not done:
-            if video_dir and k < video_episodes:  # the frame of the state acted on
-                frames.append(env.render())
-            action = agent.act(perturb_state(obs[None], rng, noise))[0]
-            obs, reward, term, trunc, _ = env.step(action)
-            episode_return += float(reward)
-            episode_length += 1
-            done = term or trunc
-        returns.append(episode_return)
-        lengths.append(episode_length)
-        if frames:  # named by the episode's row in eval.csv
-            import imageio.v2 as imageio
-
-            os.makedirs(video_dir, exist_ok=True)
-            path = os.path.join(video_dir, f"episode-{k}.mp4")
-            imageio.mimwrite(path, frames, fps=env.metadata["render_fps"], macro_block_size=1)
-            print(f"  {path}: return {episode_return:.2f}, {len(frames)} steps")
-    env.close()
-    return returns, lengths
-
-
-def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
-    """Table 3: the test's statistics into eval.json, every episode into eval.csv (eval_clean.* without
-    noise); `trained_by`, the sha256 of the ppo_ms.py that trained the agent, beside this one's."""
-    start = time.time()
-    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
-    try:
-        returns, lengths = evaluate(
-            agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed, video_dir, args.video_episodes
-        )
-    except Exception as e:  # no GL backend or no video writer: MuJoCo and imageio raise several types
-        if not video_dir:
-            raise
-        sys.unraisablehook = lambda failure: None  # the failed renderer's __del__ raises again at exit
-        raise UsageError(
-            f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
-            f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})"
-        ) from None
-    r = np.array(returns)
-    stats = {
-        "env_id": env_id,
-        "episodes": len(r),
-        "noise": args.eval_noise,
-        "mean": r.mean(),
-        "std": r.std(),
-        "median": np.median(r),
-        "max": r.max(),
-        "min": r.min(),
-        "eval_seed": args.eval_seed,
-        "wall_s": round(time.time() - start, 2),
-        **code_version(),
-        "trained_code_sha256": trained_by,
-    }
-    test = "clean" if args.eval_noise == "none" else "noisy"
-    name = os.path.join(run_dir, "eval_clean" if test == "clean" else "eval")
-    with open(name + ".csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(("episode", "return", "length"))
-        writer.writerows(zip(range(len(r)), map(repr, returns), lengths))
-    save_json(stats, name + ".json")
-    wall_s = stats["wall_s"]
-    print(f"{test} test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {wall_s} s, {name}.json")
-    for key in ("mean", "std", "median", "max", "min"):
-        print(f"  {key:<7}{stats[key]:>12.2f}")
-    return stats
-
-
-def evaluate_checkpoint(args):
-    """--eval-only: test a saved agent (a run folder: its agent.pt), on its env unless --env-id is given."""
-    path = args.checkpoint
-    if os.path.isdir(path):
-        path = os.path.join(path, "agent.pt")
-    if not os.path.isfile(path):
-        raise UsageError(f"checkpoint {path!r} does not exist")
-    agent, ckpt = load_agent(path)
-    env_id = args.env_id or ckpt["args"]["env_id"]
-    obs_dim, act_dim, agent.low, agent.high = spaces_of(env_id)
-    if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
-        raise UsageError(
-            f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
-            f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on"
-        )
-    trained_by = ckpt.get("code_sha256")  # the ppo_ms.py that trained it; older agents: in summary.json
-    summary = Path(os.path.dirname(path), "summary.json")
-    if trained_by is None and summary.is_file():
-        trained_by = json.loads(summary.read_text()).get("code_sha256")
-    # A new run folder by default: a test of a committed agent never replaces its record. The study tooling
-    # writes beside the agent by naming its folder (--output-dir and --run-name)
-    trained_run = os.path.basename(os.path.dirname(os.path.abspath(path)))
-    run_dir = os.path.join(args.output_dir, args.run_name or f"{trained_run}__test__{int(time.time())}")
-    record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")
-    if os.path.exists(record) and not args.overwrite:
-        raise UsageError(f"{record} exists: pass --overwrite to replace it, or test into another folder")
-    os.makedirs(run_dir, exist_ok=True)
-    torch.set_num_threads(args.torch_threads)
-    if args.compile:
-        print("--compile: nothing to compile in a test (the agent acts on one state at a time)")
-    return run_evaluation(agent, args, env_id, run_dir, trained_by)
 
 
 # ----------------------------------------------------------------------------- training: Alg. 1's two phases
@@ -738,13 +397,6 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
     ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
     ms_draws = ~use_agent.all(axis=1)  # the steps where MS draws for at least one env
-    episode_start = np.zeros(N, int)  # the step each env's episode in progress reached this rollout at
-
-    def record_episode(i, end):  # Dataset_MS: env i's states and clipped actions up to `end` (detail 5)
-        stretch = slice(episode_start[i], end)
-        ms_dataset.record(i, r.obs[stretch, i], np.minimum(np.maximum(r.actions[stretch, i], -1.0), 1.0))
-        episode_start[i] = end
-
     for step in range(T):
         r.obs[step] = run.next_obs
         mean = agent_policy(r.obs[step])
@@ -754,6 +406,8 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         action = mean + std * noise[step]
         r.actions[step] = action
         policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
+        if ms_dataset is not None:  # each env's episode in progress, clipped actions (detail 5)
+            ms_dataset.record(run.next_obs, policy_action)
         env_action = to_env_action(policy_action, agent.low, agent.high)
         run.next_obs, reward, term, trunc, final_obs = step_envs(envs, env_action)
         done = term | trunc
@@ -773,15 +427,11 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
                 if dynamic:  # Sec. 10: Eq. 5.1 on this run's best so far; drop what is below (detail 8)
                     run.threshold = threshold_ms(max(run.returns), args.ms_threshold_factor)
                     ms_dataset.drop_below(run.threshold)
-                record_episode(i, step + 1)
                 # Alg. 1: if sum_rewards >= threshold_MS then Dataset_MS <- (states, actions)
                 ms_dataset.end_episode(i, run.ep_return[i], run.threshold)
             run.ep_return[i] = 0.0
             run.ep_length[i] = 0
         run.global_step += N
-    if ms_dataset is not None:  # the episodes still running go on in the next rollout
-        for i in range(N):
-            record_episode(i, T)
     r.last_obs = run.next_obs
     return r
 
@@ -930,84 +580,6 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minib
     }
 
 
-def compile_loss(args, obs_dim, act_dim):
-    """--compile: minibatch_loss through torch.compile (the forward and the loss; AOTAutograd compiles their
-    backward), warmed up on throwaway nets and data: the run's weights and generators are not touched.
-    The rollout's numpy actor and the clip and Adam step stay eager: compiled, they were no faster.
-    Returns (the compiled function, its warm-up in seconds), or a UsageError where compiling fails."""
-    start = time.time()
-    torch.set_num_threads(args.torch_threads)  # inductor writes its kernels for this many threads
-    compiled = torch.compile(minibatch_loss, fullgraph=True)  # fullgraph: a graph break is an error
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size = batch_size // args.num_minibatches
-    data = torch.Generator().manual_seed(0)
-    with torch.random.fork_rng(devices=[]):  # nn.Linear's constructor draws from the main generator
-        agent = Agent(obs_dim, act_dim, args.norm_obs)
-        ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=data)
-    b = {
-        k: torch.randn(batch_size, generator=data) for k in ("advantages", "behavior_lp", "values", "returns")
-    }
-    b["nobs"] = torch.randn(batch_size, obs_dim, generator=data)
-    b["actions"] = torch.randn(batch_size, act_dim, generator=data)
-    ms_states = torch.randn(1000, obs_dim, generator=data)
-    ms_actions = torch.randn(1000, act_dim, generator=data)
-    torch._dynamo.mark_dynamic(ms_states, 0)  # Dataset_MS grows: one graph for every size
-    torch._dynamo.mark_dynamic(ms_actions, 0)
-    idx = torch.arange(minibatch_size)
-    ms_idx = torch.arange(minibatch_size)  # not idx itself: dynamo would guard on the two being one
-    try:  # without MS (PPO, or Dataset_MS still empty), then with it
-        for warm_ms in (None, ms) if args.ms else (None,):
-            inputs = (agent, warm_ms, b, idx, ms_states, ms_actions, ms_idx, torch.tensor(0.5), args)
-            compiled(*inputs)[0].backward()
-    except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
-        reason = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"[:300]
-        raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
-    return compiled, time.time() - start
-
-
-def eager_when_dynamo_gives_up(compiled):
-    """The compiled loss until dynamo gives up on it (past its recompile limit, an error under fullgraph):
-    then one line says so, and the run goes on with the eager minibatch_loss instead of stopping."""
-    current = [compiled]
-
-    def loss_fn(*inputs):
-        try:
-            return current[0](*inputs)
-        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
-            if current[0] is minibatch_loss:
-                raise
-            print(
-                f"warning: --compile gave up ({type(e).__name__}); the update goes on eager", file=sys.stderr
-            )
-            current[0] = minibatch_loss
-            return minibatch_loss(*inputs)
-
-    return loss_fn
-
-
-# progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
-TAGS = {
-    "std": "charts/std",
-    "sps": "charts/SPS",
-    "learning_rate": "charts/learning_rate",
-    "policy_loss": "losses/policy_loss",
-    "value_loss": "losses/value_loss",
-    "entropy": "losses/entropy",
-    "approx_kl": "losses/approx_kl",
-    "agent_clip_fraction": "losses/agent_clip_fraction",
-    "penalty": "losses/penalty",
-    "penalty_mean_gap": "losses/penalty_mean_gap",
-    "ms_active": "ms/active",
-    "ms_threshold": "ms/threshold",
-    "ms_dataset_pairs": "ms/dataset_pairs",
-    "ms_loss": "ms/loss",
-    "ms_sample_fraction": "ms/sample_fraction",
-    "ms_clip_share": "ms/clip_share",
-}
-COLUMNS = ["global_step", "episodic_return", *TAGS]  # progress.csv's
-RESUME_FORMAT = "ppo_ms resume 1"  # resume.pt's "format": a file without it is not one of ours
-
-
 @dataclass
 class Learner:
     """What a run trains and draws from, besides the global generators (the agent's)."""
@@ -1073,6 +645,481 @@ def make_learner(args, obs_dim, act_dim, low, high):
     return Learner(agent, ms, optimizer, ms_dataset, reward_scaler, ms_rng)
 
 
+def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
+    """One iteration of Alg. 1: a rollout of the mixture, then the update of agent and MS. Returns its
+    progress.csv row."""
+    tick = time.time()
+    agent, ms, ms_dataset = learner.agent, learner.ms, learner.ms_dataset
+    batch_size = args.num_steps * args.num_envs
+    lr = args.learning_rate
+    if args.anneal_lr:
+        lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+    learner.optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
+    # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
+    std = std_schedule(run.global_step, *std_params(args))
+    # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
+    ms_active = run.ms_trained
+    if ms_active and run.ms_active_from is None:
+        run.ms_active_from = run.global_step
+    acting_ms = ms if ms_active else None
+    # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
+    episodes_before = len(run.returns)
+    rollout = collect_rollout(
+        envs, agent, acting_ms, ms_dataset, learner.reward_scaler, run, std, args, learner.ms_rng, writer
+    )
+    run.seconds["rollout"] += time.time() - tick
+    tick = time.time()
+    # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
+    batch = prepare_batch(agent, acting_ms, rollout, std, args)
+    stats = update(
+        agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng, learner.loss_fn
+    )
+    run.ms_trained = run.ms_trained or stats["ms_trained"]
+    agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
+    run.seconds["update"] += time.time() - tick
+    if ms_active:
+        run.actions_since_active += batch_size
+        run.ms_drawn += stats["ms_drawn"]
+        run.clipped += stats["clipped_agent"] + stats["clipped_ms"]
+        run.clipped_ms += stats["clipped_ms"]
+    returns = run.returns[episodes_before:]
+    return {
+        "global_step": run.global_step,
+        "episodic_return": np.mean(returns) if returns else "",
+        "std": std,
+        "sps": int(run.global_step / sum(run.seconds.values())),
+        "learning_rate": lr,
+        "ms_active": int(ms_active),
+        "ms_threshold": run.threshold,
+        "ms_dataset_pairs": len(ms_dataset or ()),
+        **{k: stats[k] for k in TAGS if k in stats},
+    }
+
+
+# ----------------------------------------------------------------------------- noisy testing (Sec. 7)
+def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episodes=0):
+    """Sec. 7: the agent (MS dropped) acts on noisy states; episode k starts from reset(seed + k) and
+    is filmed to video_dir when k < video_episodes (detail 12). Returns (returns, lengths)."""
+    rng = np.random.default_rng(seed)
+    render = {"render_mode": "rgb_array"} if video_dir else {}
+    if video_dir and env_id.split("-")[0] in TRACKING_CAMERA:
+        render["camera_name"] = "track"
+    env = gym.make(env_id, **render)
+    returns, lengths = [], []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        frames = []
+        episode_return = 0.0
+        episode_length = 0
+        done = False
+        while not done:
+            if video_dir and k < video_episodes:  # the frame of the state acted on
+                frames.append(env.render())
+            action = agent.act(perturb_state(obs[None], rng, noise))[0]
+            obs, reward, term, trunc, _ = env.step(action)
+            episode_return += float(reward)
+            episode_length += 1
+            done = term or trunc
+        returns.append(episode_return)
+        lengths.append(episode_length)
+        if frames:  # named by the episode's row in eval.csv
+            import imageio.v2 as imageio
+
+            os.makedirs(video_dir, exist_ok=True)
+            path = os.path.join(video_dir, f"episode-{k}.mp4")
+            imageio.mimwrite(path, frames, fps=env.metadata["render_fps"], macro_block_size=1)
+            print(f"  {path}: return {episode_return:.2f}, {len(frames)} steps")
+    env.close()
+    return returns, lengths
+
+
+# ============ The method ends here. Below: the run around it (flags, records, --compile, --resume, console)
+
+
+# ----------------------------------------------------------------------------- flags and their checks
+@dataclass
+class Args:
+    # --- the run
+    exp_name: str = "ppo_ms"  # the name of this experiment, part of the default run name
+    seed: int = 1  # seed of torch, numpy and the envs; MS uses its own generator seeded from it
+    torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
+    compile: bool = False  # torch.compile the update's loss (faster once warm; needs a C++ compiler)
+    output_dir: str = "runs"  # folder holding the run folders
+    run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
+    progress: bool = True  # show a progress bar
+    resume: str | None = None  # a run folder: continue its run from its resume.pt, with its own flags
+    save_every: int = 100  # iterations between resume.pt snapshots (also written at Ctrl-C or SIGTERM)
+    env_id: str | None = None  # gymnasium id, Box actions; None: Hopper-v4 (--eval-only: the saved env)
+    # --- PPO (CleanRL's defaults where the paper is silent)
+    total_timesteps: int = 5_000_000  # env steps of training, the paper's 5M (spent in whole rollouts)
+    learning_rate: float = 3e-4  # Adam learning rate of the agent and of MS
+    num_envs: int = 1  # parallel envs
+    num_steps: int = 2048  # steps per env per rollout
+    anneal_lr: bool = True  # anneal the learning rate linearly to 0
+    gamma: float = 0.99  # discount factor
+    gae_lambda: float = 0.95  # GAE lambda (1.0 gives Monte-Carlo returns minus the value)
+    num_minibatches: int = 32  # minibatches per epoch
+    update_epochs: int = 10  # epochs K per update
+    norm_adv: bool = True  # normalise advantages per minibatch
+    clip_coef: float = 0.2  # PPO clip epsilon (Eq. 3.2, 4.4)
+    clip_vloss: bool = True  # clip the value loss as CleanRL does
+    ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)
+    vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4), on 0.5 * MSE: an effective 0.25 (detail 2)
+    max_grad_norm: float = 0.5  # gradient-norm clip of the agent and of MS
+    target_kl: float | None = None  # stop the epochs early past this approximate KL; None: never
+    norm_obs: bool = True  # normalise observations by running statistics kept inside the model
+    norm_reward: bool = True  # scale rewards by the running std of the discounted return
+    # --- the fixed std of Table 1
+    std_preset: Literal["standard", "greedy"] = "standard"  # std schedule of Table 1
+    std_init: float | None = None  # initial std; None: the preset's
+    std_decay_rate: float | None = None  # std decrement per decay period; None: the preset's
+    std_decay_freq: int | None = None  # env steps per decay period; None: the preset's
+    std_min: float | None = None  # minimum std; None: the preset's
+    # --- Model-Support
+    ms: bool = True  # use Model-Support (--no-ms is plain PPO)
+    ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
+    ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
+    ms_threshold: float | None = None  # absolute threshold_MS, which wins over every other source
+    ppo_best_return: str | None = None  # Eq. 5.1's PPO best: number or PPO run folder; None: the table
+    ms_threshold_mode: Literal["fixed", "dynamic"] = "fixed"  # dynamic: Eq. 5.1 on this run's best so far
+    ms_dataset_size: int = 200_000  # Dataset_MS bound in state-action pairs (FIFO over whole episodes)
+    behavior_logprob: Literal["mixture", "selected"] = "mixture"  # Eq. 4.3: mixture density or drawer's
+    penalty_coef: float = 0.0  # weight of Eq. 4.5's penalty in the loss (0: logged only)
+    # --- the test (Sec. 7) and the saved agent
+    eval_episodes: int = 10  # test episodes after training (the paper uses 500; 0: no test)
+    eval_noise: Literal["none", "add", "mul", "mixed"] = "mixed"  # Sec. 7; none: the clean test, eval_clean.*
+    eval_seed: int = 12345  # seed of the test's envs and noise
+    eval_only: bool = False  # only test the agent of --checkpoint
+    checkpoint: str | None = None  # agent.pt, or its run folder, to test with --eval-only
+    overwrite: bool = False  # replace a run's records, or a test record (eval*.json), that exists already
+    save_best: bool = False  # also keep agent_best.pt, the agent at its best 10-episode training return
+    capture_video: bool = False  # record episodes of the test to <run>/videos/ as mp4
+    video_episodes: int = 3  # how many of the test's episodes --capture-video records
+
+
+class UsageError(Exception):
+    """Bad input: main() prints `error: <message>` and exits with code 2."""
+
+
+def spaces_of(env_id):
+    """(obs_dim, act_dim, low, high) of a Box-action env, or a UsageError."""
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # gymnasium raises several types for ids and missing extras
+        raise UsageError(
+            f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4"
+        ) from None
+    warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)  # gymnasium's v4 warning: once
+    act, obs = env.action_space, env.observation_space
+    env.close()
+    if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
+        raise UsageError(
+            f"{env_id} has action space {act} and observation space {obs}; "
+            "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)"
+        )
+    low = act.low.astype(np.float64)
+    high = act.high.astype(np.float64)
+    if np.all(low == -1.0) and np.all(high == 1.0):  # the policy's own [-1, 1]: no rescaling
+        return obs.shape[0], act.shape[0], None, None
+    return obs.shape[0], act.shape[0], low, high
+
+
+# Each float flag must be finite; these flags must also lie in their interval (low, high, closed_low,
+# closed_high): a closed end is allowed, an open one is not
+POSITIVE_FLAGS = (
+    "total_timesteps num_envs num_steps num_minibatches update_epochs ms_dataset_size torch_threads "
+    "video_episodes save_every learning_rate clip_coef max_grad_norm target_kl"
+).split()
+INTERVALS = {
+    "gamma": (0.0, 1.0, False, True),
+    "gae_lambda": (0.0, 1.0, True, True),
+    "ms_p": (0.0, 1.0, True, True),
+    "ms_threshold_factor": (0.0, 1.0, True, False),
+    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], (0.0, math.inf, True, False)),
+    **dict.fromkeys(POSITIVE_FLAGS, (0.0, math.inf, False, False)),
+}
+
+
+def check_args(args):
+    for f in fields(args):
+        value = getattr(args, f.name)
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"{flag} must be a finite number, got {value}")
+        if f.name not in INTERVALS or value is None:
+            continue
+        low, high, closed_low, closed_high = INTERVALS[f.name]
+        above_low = low <= value if closed_low else low < value
+        below_high = value <= high if closed_high else value < high
+        if not (above_low and below_high):
+            interval = f"{'[' if closed_low else '('}{low:g}, {high:g}{']' if closed_high else ')'}"
+            raise UsageError(f"{flag} must lie in {interval}, got {value}")
+    std_init, decay_rate, decay_freq, std_min = std_params(args)
+    if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
+        raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
+    if (args.num_envs * args.num_steps) % args.num_minibatches:
+        batch_size = args.num_envs * args.num_steps
+        raise UsageError(
+            f"--num-minibatches ({args.num_minibatches}) must divide num_envs * num_steps ({batch_size})"
+        )
+    if args.eval_only and not (args.checkpoint and args.eval_episodes):
+        raise UsageError("--eval-only needs --checkpoint PATH/agent.pt and a positive --eval-episodes")
+    if args.resume and args.eval_only:
+        raise UsageError("--resume continues a training run; --eval-only tests an agent: pass one of them")
+    if args.checkpoint and not args.eval_only:
+        raise UsageError("--checkpoint is read only with --eval-only (training always starts from scratch)")
+    if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
+        raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
+
+
+def fixed_threshold(args):
+    """Sec. 5.1: (threshold_MS, where it came from), first match wins; None in dynamic mode. Eq. 5.1's PPO
+    best: --ppo-best-return (a number, or a PPO run's folder or summary.json), else the built-in table."""
+    factor, given = args.ms_threshold_factor, args.ppo_best_return
+    if args.ms_threshold is not None:
+        return args.ms_threshold, f"{args.ms_threshold:g} (--ms-threshold)"
+    if args.ms_threshold_mode == "dynamic":
+        return None, f"dynamic, Eq. 5.1 with factor {factor:g} on this run's best episode so far"
+    best, source = REFERENCE_BEST_RETURNS.get(args.env_id, math.nan), "the built-in table"
+    if given is not None:
+        path = os.path.join(given, "summary.json") if os.path.isdir(given) else given
+        try:
+            if os.path.exists(path):
+                best, source = float(json.loads(Path(path).read_text())["best_return"]), path
+            else:
+                best, source = float(given), "--ppo-best-return"
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise UsageError(
+                f"--ppo-best-return {given!r} is neither a number nor a run folder or summary.json "
+                f"with a best_return ({type(e).__name__})"
+            ) from None
+    if not math.isfinite(best):
+        raise UsageError(
+            f"no finite PPO best return for {args.env_id} from {source}: add --ppo-best-return R or a PPO "
+            "run's folder, --ms-threshold T, --ms-threshold-mode dynamic or --no-ms"
+        )
+    threshold = threshold_ms(best, factor)
+    return threshold, f"{threshold:.1f}, Eq. 5.1 with factor {factor:g} on PPO's best {best:g} ({source})"
+
+
+# ----------------------------------------------------------------------------- records
+def code_version():
+    """The sha256 of this file and, in a git checkout, its commit: stamped on every run record."""
+    commit = None
+    if shutil.which("git"):
+        here = os.path.dirname(os.path.abspath(__file__))
+        git = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True)
+        commit = git.stdout.strip() or None
+    return {"code_sha256": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(), "git_commit": commit}
+
+
+def machine():
+    """The CPU, OS and library versions a record was made on: floats differ from one machine to another."""
+    from importlib.metadata import version
+
+    cpuinfo = Path("/proc/cpuinfo").read_text() if os.path.isfile("/proc/cpuinfo") else ""  # Linux names it
+    models = [line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")]
+    found = {"cpu": models[0] if models else platform.processor(), "cores": os.cpu_count()}
+    found.update(os=platform.platform(), python=platform.python_version())
+    found.update({name: version(name) for name in ("torch", "numpy", "gymnasium", "mujoco", "box2d")})
+    return {**found, "torch_threads": torch.get_num_threads()}
+
+
+def atomic_save(write, path):
+    """Write to a temporary file, then rename: a crash never leaves half a file."""
+    write(f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def save_json(obj, path):
+    text = json.dumps(obj, indent=2)
+    atomic_save(lambda tmp: Path(tmp).write_text(text), path)
+
+
+def save_agent(path, agent, ms, args):
+    ckpt = {
+        "agent": agent.state_dict(),
+        "args": asdict(args),
+        "obs_dim": agent.obs_dim,
+        "act_dim": agent.act_dim,
+    }
+    ckpt.update(low=None if agent.low is None else agent.low.tolist())
+    ckpt.update(high=None if agent.high is None else agent.high.tolist())
+    if ms is not None:
+        ckpt["ms"] = ms.state_dict()
+    ckpt.update(code_version())
+    atomic_save(lambda tmp: torch.save(ckpt, tmp), path)
+
+
+def load_agent(path):
+    """(agent, checkpoint dict) from an agent.pt, or a UsageError; agent.act(obs) gives the env's action."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        low, high = (None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high"))
+        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high)
+        agent.load_state_dict(ckpt["agent"])
+    except Exception as e:  # torch's own message runs to hundreds of characters: its type says enough
+        raise UsageError(f"cannot load {path!r}: not an agent.pt of ppo_ms.py ({type(e).__name__})") from None
+    return agent.eval(), ckpt
+
+
+def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
+    """Table 3: the test's statistics into eval.json, every episode into eval.csv (eval_clean.* without
+    noise); `trained_by`, the sha256 of the ppo_ms.py that trained the agent, beside this one's."""
+    start = time.time()
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
+    try:
+        returns, lengths = evaluate(
+            agent, env_id, args.eval_episodes, args.eval_noise, args.eval_seed, video_dir, args.video_episodes
+        )
+    except Exception as e:  # no GL backend or no video writer: MuJoCo and imageio raise several types
+        if not video_dir:
+            raise
+        sys.unraisablehook = lambda failure: None  # the failed renderer's __del__ raises again at exit
+        raise UsageError(
+            f"--capture-video failed ({type(e).__name__}: {e}); MuJoCo renders offscreen with "
+            f"MUJOCO_GL=egl or osmesa (now {os.environ.get('MUJOCO_GL')})"
+        ) from None
+    r = np.array(returns)
+    stats = {"env_id": env_id, "episodes": len(r), "noise": args.eval_noise}
+    stats.update(mean=r.mean(), std=r.std(), median=np.median(r), max=r.max(), min=r.min())
+    stats.update(eval_seed=args.eval_seed, wall_s=round(time.time() - start, 2), **code_version())
+    stats.update(trained_code_sha256=trained_by, machine=machine())
+    test = "clean" if args.eval_noise == "none" else "noisy"
+    name = os.path.join(run_dir, "eval_clean" if test == "clean" else "eval")
+    with open(name + ".csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(("episode", "return", "length"))
+        writer.writerows(zip(range(len(r)), map(repr, returns), lengths))
+    save_json(stats, name + ".json")
+    wall_s = stats["wall_s"]
+    print(f"{test} test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {wall_s} s, {name}.json")
+    for key in ("mean", "std", "median", "max", "min"):
+        print(f"  {key:<7}{stats[key]:>12.2f}")
+    return stats
+
+
+def evaluate_checkpoint(args):
+    """--eval-only: test a saved agent (a run folder: its agent.pt), on its env unless --env-id is given."""
+    path = args.checkpoint
+    if os.path.isdir(path):
+        path = os.path.join(path, "agent.pt")
+    if not os.path.isfile(path):
+        raise UsageError(f"checkpoint {path!r} does not exist")
+    agent, ckpt = load_agent(path)
+    env_id = args.env_id or ckpt["args"]["env_id"]
+    obs_dim, act_dim, agent.low, agent.high = spaces_of(env_id)
+    if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
+        raise UsageError(
+            f"the checkpoint has observation/action sizes {agent.obs_dim}/{agent.act_dim}, "
+            f"{env_id} has {obs_dim}/{act_dim}: pass the env it was trained on"
+        )
+    trained_by = ckpt.get("code_sha256")  # the ppo_ms.py that trained it; older agents: in summary.json
+    summary = Path(os.path.dirname(path), "summary.json")
+    if trained_by is None and summary.is_file():
+        trained_by = json.loads(summary.read_text()).get("code_sha256")
+    # A new run folder by default: a test of a committed agent never replaces its record. The study tooling
+    # writes beside the agent by naming its folder (--output-dir and --run-name)
+    trained_run = os.path.basename(os.path.dirname(os.path.abspath(path)))
+    run_dir = os.path.join(args.output_dir, args.run_name or f"{trained_run}__test__{int(time.time())}")
+    record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")
+    if os.path.exists(record) and not args.overwrite:
+        raise UsageError(f"{record} exists: pass --overwrite to replace it, or test into another folder")
+    created = os.path.abspath(run_dir)  # the outermost folder this test creates, removed again if it fails
+    while not os.path.exists(os.path.dirname(created)):
+        created = os.path.dirname(created)
+    created = None if os.path.exists(created) else created
+    os.makedirs(run_dir, exist_ok=True)
+    torch.set_num_threads(args.torch_threads)  # --compile has nothing to compile here: one state at a time
+    try:
+        return run_evaluation(agent, args, env_id, run_dir, trained_by)
+    except BaseException:  # a failed test leaves no folder of its own behind
+        if created:
+            shutil.rmtree(created, ignore_errors=True)
+        raise
+
+
+# ----------------------------------------------------------------------------- --compile
+def compile_loss(args, obs_dim, act_dim):
+    """--compile: minibatch_loss through torch.compile (forward and loss; AOTAutograd compiles the backward),
+    warmed up on throwaway nets and data: the run's weights and generators are not touched. The numpy actor
+    and the clip and Adam step stay eager (compiled, no faster). Returns (the compiled loss, its warm-up in
+    seconds), or a UsageError where compiling fails."""
+    start = time.time()
+    torch.set_num_threads(args.torch_threads)  # inductor writes its kernels for this many threads
+    compiled = torch.compile(minibatch_loss, fullgraph=True)  # fullgraph: a graph break is an error
+    batch_size = args.num_envs * args.num_steps
+    data = torch.Generator().manual_seed(0)
+    with torch.random.fork_rng(devices=[]):  # nn.Linear's constructor draws from the main generator
+        agent = Agent(obs_dim, act_dim, args.norm_obs)
+        ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=data)
+    b = {
+        k: torch.randn(batch_size, generator=data) for k in ("advantages", "behavior_lp", "values", "returns")
+    }
+    b["nobs"] = torch.randn(batch_size, obs_dim, generator=data)
+    b["actions"] = torch.randn(batch_size, act_dim, generator=data)
+    ms_states = torch.randn(1000, obs_dim, generator=data)
+    ms_actions = torch.randn(1000, act_dim, generator=data)
+    torch._dynamo.mark_dynamic(ms_states, 0)  # Dataset_MS grows: one graph for every size
+    torch._dynamo.mark_dynamic(ms_actions, 0)
+    idx = torch.arange(batch_size // args.num_minibatches)
+    ms_idx = idx.clone()  # not idx itself: dynamo would guard on the two being one
+    try:  # without MS (PPO, or Dataset_MS still empty), then with it
+        for warm_ms in (None, ms) if args.ms else (None,):
+            inputs = (agent, warm_ms, b, idx, ms_states, ms_actions, ms_idx, torch.tensor(0.5), args)
+            compiled(*inputs)[0].backward()
+    except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
+        reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
+        raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
+    return compiled, time.time() - start
+
+
+def eager_when_dynamo_gives_up(compiled):
+    """The compiled loss until dynamo gives up on it (past its recompile limit, an error under fullgraph):
+    then one line says so, and the run goes on with the eager minibatch_loss instead of stopping."""
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        if compiled is not None:
+            try:
+                return compiled(*inputs)
+            except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
+                print(
+                    f"warning: --compile gave up ({type(e).__name__}); the update goes on eager",
+                    file=sys.stderr,
+                )
+                compiled = None
+        return minibatch_loss(*inputs)
+
+    return loss_fn
+
+
+# ----------------------------------------------------------------------------- logs and --resume
+# progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
+TAGS = {
+    "std": "charts/std",
+    "sps": "charts/SPS",
+    "learning_rate": "charts/learning_rate",
+    "policy_loss": "losses/policy_loss",
+    "value_loss": "losses/value_loss",
+    "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl",
+    "agent_clip_fraction": "losses/agent_clip_fraction",
+    "penalty": "losses/penalty",
+    "penalty_mean_gap": "losses/penalty_mean_gap",
+    "ms_active": "ms/active",
+    "ms_threshold": "ms/threshold",
+    "ms_dataset_pairs": "ms/dataset_pairs",
+    "ms_loss": "ms/loss",
+    "ms_sample_fraction": "ms/sample_fraction",
+    "ms_clip_share": "ms/clip_share",
+}
+
+
+COLUMNS = ["global_step", "episodic_return", *TAGS]  # progress.csv's
+RESUME_FORMAT = "ppo_ms resume 1"  # resume.pt's "format": a file without it is not one of ours
+
+
 def save_resume(run_dir, iteration, learner, run, args, progress_bytes):
     """resume.pt after `iteration`: the learner's state, the run's counters and progress.csv's length."""
     run_state = {k: v for k, v in vars(run).items() if k not in ("next_obs", "ep_return", "ep_length")}
@@ -1084,6 +1131,8 @@ def save_resume(run_dir, iteration, learner, run, args, progress_bytes):
 def read_resume(run_dir):
     """The resume.pt of a run folder, or a UsageError."""
     path = os.path.join(run_dir, "resume.pt")
+    if not os.path.isdir(run_dir):
+        raise UsageError(f"--resume {run_dir}: no such folder; pass a run folder, such as runs/<run>")
     if not os.path.isfile(path):
         raise UsageError(f"{path} does not exist: the run finished, or stopped before its first save")
     try:  # a pickle: our own file, in the user's own run folder
@@ -1151,57 +1200,7 @@ def log_iteration(writer, progress_file, progress_csv, row):
             writer.add_scalar(tag, row[key], row["global_step"])
 
 
-def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
-    """One iteration of Alg. 1: a rollout of the mixture, then the update of agent and MS. Returns its
-    progress.csv row."""
-    tick = time.time()
-    agent, ms, ms_dataset = learner.agent, learner.ms, learner.ms_dataset
-    batch_size = args.num_steps * args.num_envs
-    lr = args.learning_rate
-    if args.anneal_lr:
-        lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
-    learner.optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
-    # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
-    std = std_schedule(run.global_step, *std_params(args))
-    # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
-    ms_active = run.ms_trained
-    if ms_active and run.ms_active_from is None:
-        run.ms_active_from = run.global_step
-    acting_ms = ms if ms_active else None
-    # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
-    episodes_before = len(run.returns)
-    rollout = collect_rollout(
-        envs, agent, acting_ms, ms_dataset, learner.reward_scaler, run, std, args, learner.ms_rng, writer
-    )
-    run.seconds["rollout"] += time.time() - tick
-    tick = time.time()
-    # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
-    batch = prepare_batch(agent, acting_ms, rollout, std, args)
-    stats = update(
-        agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng, learner.loss_fn
-    )
-    run.ms_trained = run.ms_trained or stats["ms_trained"]
-    agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
-    run.seconds["update"] += time.time() - tick
-    if ms_active:
-        run.actions_since_active += batch_size
-        run.ms_drawn += stats["ms_drawn"]
-        run.clipped += stats["clipped_agent"] + stats["clipped_ms"]
-        run.clipped_ms += stats["clipped_ms"]
-    returns = run.returns[episodes_before:]
-    return {
-        "global_step": run.global_step,
-        "episodic_return": np.mean(returns) if returns else "",
-        "std": std,
-        "sps": int(run.global_step / sum(run.seconds.values())),
-        "learning_rate": lr,
-        "ms_active": int(ms_active),
-        "ms_threshold": run.threshold,
-        "ms_dataset_pairs": len(ms_dataset or ()),
-        **{k: stats[k] for k in TAGS if k in stats},
-    }
-
-
+# ----------------------------------------------------------------------------- train() and the console
 def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
     batch_size = args.num_steps * args.num_envs
@@ -1234,10 +1233,18 @@ def train(args):
     writer, progress_file, progress_csv = open_logs(args, run_dir, resumed_step, progress_bytes)
     agent, ms = learner.agent, learner.ms
     start_time = time.time() - run.wall_s
-    from tqdm import tqdm
+    stamps = {**code_version(), "machine": machine()}  # once: every summary.json names code and machine
+    resume_step = resumed_step  # the step resume.pt holds (None: no resume.pt yet)
 
-    bar = tqdm(total=num_iterations * batch_size, disable=not args.progress, unit="step", dynamic_ncols=True)
-    bar.update(run.global_step)
+    def save_summary(interrupted):  # summary.json describes the folder: its last complete iteration
+        wall_s = time.time() - start_time
+        summary = make_summary(args, run, run_name, learner.ms_dataset, wall_s, interrupted, stamps)
+        summary["resume_step"] = resume_step
+        save_json(summary, os.path.join(run_dir, "summary.json"))
+        return summary
+
+    summary = save_summary(interrupted=True)  # not finished: what a stop now leaves
+    bar = progress_bar(num_iterations * batch_size, run.global_step, args.progress)
     last_std = std_schedule(run.global_step, *std_params(args))
     interrupted = False
     stop = []  # Ctrl-C or SIGTERM: stop once this iteration is done and saved; a second Ctrl-C stops now
@@ -1260,12 +1267,14 @@ def train(args):
             run.wall_s = time.time() - start_time
             if stop or iteration % args.save_every == 0:  # the snapshot a --resume continues from
                 save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
+                resume_step = run.global_step
+            summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt
             if stop:
                 interrupted = True
                 break
             bar.update(batch_size)
             bar.set_postfix(SPS=row["sps"], ret=f"{avg_return:.1f}", std=last_std, MS=row["ms_active"])
-    except KeyboardInterrupt:  # a second Ctrl-C: stop at once; resume.pt holds the last snapshot
+    except KeyboardInterrupt:  # a second Ctrl-C: stop at once; summary.json and resume.pt stay as they are
         interrupted = True
     finally:  # whatever ends the loop, the caller's handlers come back
         for signum, handler in handlers.items():
@@ -1273,55 +1282,52 @@ def train(args):
     bar.close()
     for env in envs:
         env.close()
-    summary = make_summary(args, run, run_name, learner.ms_dataset, time.time() - start_time, interrupted)
-    save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args)
-    save_json(summary, os.path.join(run_dir, "summary.json"))
-    writer.close()
-    progress_file.close()
-    if interrupted:
-        if os.path.exists(os.path.join(run_dir, "resume.pt")):
-            print(
-                f"interrupted: agent.pt, summary.json in {run_dir}; --resume {run_dir} goes on",
-                file=sys.stderr,
-            )
-        else:  # a second Ctrl-C before the first save: nothing to resume from
-            print(f"interrupted: agent.pt, summary.json in {run_dir}; no resume.pt yet", file=sys.stderr)
-    else:
+    save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args)  # after a second Ctrl-C: as it stopped
+    if not interrupted:
         if os.path.exists(os.path.join(run_dir, "resume.pt")):  # the run is complete: its records stay small
             os.remove(os.path.join(run_dir, "resume.pt"))
-        if args.eval_episodes:
-            summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir, summary["code_sha256"])
+        resume_step = None
+        summary = save_summary(interrupted=False)
+    writer.close()
+    progress_file.close()
+    if interrupted:  # after a second Ctrl-C before the first save, nothing to resume from
+        then = f"--resume {run_dir} goes on" if resume_step is not None else "no resume.pt yet"
+        print(f"interrupted: agent.pt, summary.json in {run_dir}; {then}", file=sys.stderr)
+    elif args.eval_episodes:
+        summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir, summary["code_sha256"])
     print(describe_end(summary, run_dir, last_std, args))
     return summary
 
 
-def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted):
+def progress_bar(total_steps, done_steps, show):
+    """tqdm over env steps; a resumed run's bar starts at its step, its rate and ETA this process's own."""
+    from tqdm import tqdm
+
+    return tqdm(total=total_steps, initial=done_steps, disable=not show, unit="step", dynamic_ncols=True)
+
+
+def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted, stamps):
     """summary.json: the run's settings, its training returns, what MS did (Table 4), its timings."""
     copied = "env_id exp_name seed total_timesteps std_preset ms_p behavior_logprob ms_threshold_mode"
     summary = {k: getattr(args, k) for k in copied.split()}
-    last_10 = float(np.mean(run.returns[-10:])) if run.returns else None
+    threshold = None if run.threshold is None else float(run.threshold)
+    summary.update(ms_enabled=args.ms, run_name=run_name, global_step=run.global_step)
     summary.update(
-        ms_enabled=args.ms,
-        run_name=run_name,
-        global_step=run.global_step,
-        ms_active_from_step=run.ms_active_from,
-        ms_threshold=None if run.threshold is None else float(run.threshold),
-        ms_dataset_pairs=len(ms_dataset or ()),
-        ms_sample_fraction=run.ms_drawn / max(1, run.actions_since_active),
-        ms_clip_share=run.clipped_ms / max(1, run.clipped),
-        final_avg_return=last_10,
-        best_return=float(max(run.returns)) if run.returns else None,
-        episodes=len(run.returns),
-        sps=int(run.global_step / max(1e-9, sum(run.seconds.values()))),
-        time_rollout_s=round(run.seconds["rollout"], 3),
-        time_update_s=round(run.seconds["update"], 3),
-        wall_s=round(wall_s, 2),
-        resumed_at_steps=run.resumed_at,
-        compiled=args.compile,
-        interrupted=interrupted,
-        **code_version(),
+        ms_active_from_step=run.ms_active_from, ms_threshold=threshold, ms_dataset_pairs=len(ms_dataset or ())
     )
-    return summary
+    # Table 4: MS's share of the actions once it is active, and of the clipped samples
+    summary.update(ms_sample_fraction=run.ms_drawn / max(1, run.actions_since_active))
+    summary.update(ms_clip_share=run.clipped_ms / max(1, run.clipped))
+    last_10 = float(np.mean(run.returns[-10:])) if run.returns else None
+    best = float(max(run.returns)) if run.returns else None
+    summary.update(final_avg_return=last_10, best_return=best, episodes=len(run.returns))
+    summary.update(sps=int(run.global_step / max(1e-9, sum(run.seconds.values()))))
+    summary.update(
+        time_rollout_s=round(run.seconds["rollout"], 3), time_update_s=round(run.seconds["update"], 3)
+    )
+    summary.update(wall_s=round(wall_s, 2), resumed_at_steps=run.resumed_at, compiled=args.compile)
+    # interrupted: True until the run completes (a stop, or a run still going)
+    return {**summary, "interrupted": interrupted, **stamps}
 
 
 def describe_start(args, num_iterations, batch_size, source, resumed_step=None, warmup_s=None):
@@ -1405,6 +1411,10 @@ def main(argv=None):
     mujoco.set_mju_user_warning(
         lambda message: warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=1)
     )
+    # Two expected, harmless warnings are silenced, so that bad input prints one line and nothing else:
+    # gymnasium's for the paper's v4 ids, and MuJoCo's for an attribute some envs' models still use
+    warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)
+    warnings.filterwarnings("ignore", "MuJoCo: compiler attribute 'settotalmass'", RuntimeWarning)
     try:
         args = parse_args(argv)
         if args.capture_video:

@@ -266,10 +266,10 @@ def test_ms_dataset_gate_fifo_bound(lengths, max_pairs, threshold, seed):
     for k, length in enumerate(lengths):
         env = k % 2
         states = np.full((length, 3), k, np.float32)
-        cut = int(rng.integers(0, length + 1))  # the episode spans two rollouts: two stretches
-        data.record(env, states[:cut], np.full((cut, 2), k, np.float32))
-        data.record(1 - env, np.full((2, 3), -1, np.float32), np.zeros((2, 2), np.float32))  # still running
-        data.record(env, states[cut:], np.full((length - cut, 2), k, np.float32))
+        for t in range(length):  # the other env's steps interleave, as in a rollout
+            step_states, step_actions = [np.full(3, -1, np.float32)] * 2, [np.zeros(2, np.float32)] * 2
+            step_states[env], step_actions[env] = states[t], np.full(2, k, np.float32)
+            data.record(step_states, step_actions)
         data.current[1 - env] = ([], [])  # the other env's episode is still running
         ret = float(rng.uniform(-5, 5))
         data.end_episode(env, ret, threshold)
@@ -294,7 +294,7 @@ def test_ms_dataset_gate_fifo_bound(lengths, max_pairs, threshold, seed):
 def test_ms_dataset_drop_below():
     data = MSDataset(100, 1)
     for ret in (1.0, 5.0, 3.0):
-        data.record(0, np.zeros((1, 2), np.float32), np.zeros((1, 1), np.float32))
+        data.record(np.zeros((1, 2), np.float32), np.zeros((1, 1), np.float32))
         data.end_episode(0, ret, -math.inf)
     data.drop_below(3.0)
     assert [e[0] for e in data.episodes] == [5.0, 3.0] and len(data) == 2
@@ -456,7 +456,7 @@ def test_end_to_end_files(tmp_path, env_id):
         f"noisy test, the agent alone (mean action): mean {test['mean']:.1f} of 2 episodes (mixed)",
     ]
     assert f"{run_dir / 'eval.json'}" in r.stdout
-    assert r.stderr.count("is out of date") == (env_id.endswith("-v4"))  # gymnasium's v4 warning: once
+    assert "is out of date" not in r.stderr and "\x1b[" not in r.stderr  # the expected warning: silenced
 
 
 def test_the_console_says_why_ms_never_activated_and_run_folders_suit_every_file_system(tmp_path, capsys):
@@ -516,6 +516,7 @@ BAD_INPUT = [
     (["--eval-only"], "--checkpoint"),
     (["--eval-only", "--checkpoint", "/no/such/agent.pt"], "does not exist"),
     (["--checkpoint", "runs/x/agent.pt"], "--eval-only"),
+    (["--num-minibatches", "7"], "must divide num_envs * num_steps (64)"),
     (["--env-id", "Pendulum-v1", "--ppo-best-return", "/no/such/run"], "--ppo-best-return"),
 ]
 
@@ -590,11 +591,37 @@ def test_check_args_at_both_ends_of_every_interval():
     assert not wrong, wrong
 
 
-def test_bad_input_through_the_cli(tmp_path):
-    r = run_cli("--env-id", "CartPole-v1", "--output-dir", str(tmp_path))
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines()[-1].startswith("error:")
-    assert run_cli("--eval-noise", "loud").returncode == 2  # tyro's own message
+def test_bad_input_through_the_cli_is_one_line_and_nothing_else(tmp_path):
+    """What a user sees: the error line alone; gymnasium's v4 warning and MuJoCo's are silenced."""
+    for flags in (
+        ["--env-id", "CartPole-v1"],
+        [
+            "--env-id",
+            "Hopper-v4",
+            "--ppo-best-return",
+            str(tmp_path / "no_such_run"),
+        ],  # after a v4 env is made
+        ["--num-minibatches", "7"],
+        ["--eval-noise", "loud"],  # tyro's own message
+    ):
+        r = run_cli(*flags, "--output-dir", str(tmp_path))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), (flags, r.stderr)
+    assert "num_envs * num_steps (2048)" in run_cli("--num-minibatches", "7").stderr
+
+
+def test_a_resumed_runs_progress_bar_shows_this_processs_rate_and_eta(capsys):
+    """60,000 of 100,000 steps done before; this process does 1,000 in 0.2 s: the bar says about 5,000
+    steps/s and about 8 s left (counting the resumed steps would say 300,000/s and nothing left)."""
+    bar = ppo_ms.progress_bar(100_000, 60_000, True)
+    time.sleep(0.2)
+    bar.update(1_000)
+    text = bar.format_meter(**bar.format_dict)
+    bar.close()
+    rate = float(re.search(r"([0-9.]+)step/s", text).group(1))
+    minutes, seconds = map(int, re.search(r"<([0-9]+):([0-9]+)", text).groups())
+    assert text.startswith(" 61%") and 1_000 < rate < 5_100, text
+    assert 7 <= 60 * minutes + seconds <= 40, text
 
 
 # ----------------------------------------------------------------------------- noisy testing (Sec. 7)
@@ -824,7 +851,8 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     assert summary["interrupted"] is True and 0 < summary["global_step"] < 2_000_000
     agent, _ = ppo_ms.load_agent(str(tmp_path / "stopped" / "agent.pt"))
     rows = load_progress(tmp_path / "stopped")
-    assert len(rows) >= 2 and int(rows[-1]["global_step"]) <= summary["global_step"]
+    assert len(rows) >= 2 and int(rows[-1]["global_step"]) == summary["global_step"] == summary["resume_step"]
+    assert_folder_agrees(tmp_path / "stopped")
     assert not any(name.endswith(".tmp") for name in os.listdir(tmp_path / "stopped"))
 
 
@@ -955,7 +983,8 @@ def test_eq_4_1_ms_learns_the_stored_actions():
     above = states[:, :1] > np.median(states[:, 0])
     targets = np.where(above, 0.5, -0.5) * np.ones(agent.act_dim)  # zero mean
     data = MSDataset(10_000, 1)
-    data.record(0, states, targets.astype(np.float32))  # one env, one long episode
+    for state, target in zip(states, targets.astype(np.float32)):  # one env, one long episode
+        data.record(state[None], target[None])
     data.end_episode(0, 1.0, 0.0)
     assert len(data) == len(states)
     optimizer = torch.optim.Adam(list(agent.parameters()) + list(ms.parameters()), lr=3e-3, eps=1e-5)
@@ -1102,7 +1131,8 @@ def test_gradient_clipping_bounds_every_step_of_agent_and_ms(learning_rollout):
     agent, args = copy.deepcopy(agent), dataclasses.replace(args, max_grad_norm=1e-3, update_epochs=2)
     ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
     data = MSDataset(1000, 1)
-    data.record(0, r.obs[:100, 0], np.full((100, agent.act_dim), 0.5, np.float32))
+    for state in r.obs[:100, 0]:
+        data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
     data.end_episode(0, 1.0, 0.0)
     optimizer = RecordingAdam(agent.parameters(), ms.parameters(), lr=args.learning_rate)
     b = prepare_batch(agent, None, r, 0.5, args)
@@ -1511,7 +1541,7 @@ def x_rendering_works():
     return r.returncode == 0
 
 
-def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
+def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint, tmp_path):
     if x_rendering_works():
         pytest.skip("X rendering works here: MUJOCO_GL=glx is a GL backend on this machine")
     # mujoco loads glx; gymnasium renders with none
@@ -1526,15 +1556,18 @@ def test_capture_video_without_a_gl_backend_is_one_error_line(checkpoint):
             "--eval-episodes",
             "1",
             "--capture-video",
+            "--output-dir",
+            str(tmp_path / "tests"),
         ],
         capture_output=True,
         text=True,
         timeout=120,
         env=env,
-        cwd=HERE,
+        cwd=tmp_path,
     )
     assert r.returncode == 2 and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: --capture-video failed")
+    assert not (tmp_path / "tests").exists()  # the test's folder is removed again: nothing was written
 
 
 def test_readme_act_example_runs_as_written(monkeypatch, capsys):
@@ -1702,6 +1735,45 @@ def equal_states(a, b):
     return type(a) is type(b) and (a == b or (a != a and b != b))  # NaN is NaN here
 
 
+def assert_folder_agrees(run_dir):
+    """summary.json describes the folder: its last complete iteration is progress.csv's last row, and it
+    names the step resume.pt holds (where a --resume goes on), null where there is none."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    rows = load_progress(run_dir)
+    assert summary["global_step"] == (int(rows[-1]["global_step"]) if rows else 0), summary["global_step"]
+    resume = run_dir / "resume.pt"
+    held = torch.load(resume, weights_only=False)["run"]["global_step"] if resume.exists() else None
+    assert summary["resume_step"] == held, (summary["resume_step"], held)
+    assert summary["machine"]["cpu"] and summary["machine"]["torch"] == torch.__version__
+    return summary
+
+
+@pytest.mark.parametrize("stop", ["SIGTERM", "SIGINT", "second SIGINT", "second SIGINT before resume.pt"])
+def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monkeypatch, stop):
+    """After iteration 3 of 8 (resume.pt every 2), a stop: SIGTERM or Ctrl-C at the end of the iteration,
+    or a second Ctrl-C in the middle of the next one (or of the first, before any resume.pt)."""
+    signum = signal.SIGTERM if stop == "SIGTERM" else signal.SIGINT
+    real_update, updates = ppo_ms.update, []
+
+    def update_then_signal(*a, **kw):
+        updates.append(1)
+        if stop.startswith("second") and len(updates) == (1 if "before" in stop else 4):
+            os.kill(os.getpid(), signal.SIGINT)  # the first asks for a stop at the iteration's end,
+            os.kill(os.getpid(), signal.SIGINT)  # the second stops it here, in the middle of the update
+        stats = real_update(*a, **kw)
+        if not stop.startswith("second") and len(updates) == 3:
+            os.kill(os.getpid(), signum)
+        return stats
+
+    monkeypatch.setattr(ppo_ms, "update", update_then_signal)
+    summary = ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, total_timesteps=128 * 8, save_every=2))
+    run_dir = tmp_path / "run"
+    assert summary["interrupted"] and assert_folder_agrees(run_dir)["interrupted"]
+    expected = {"SIGTERM": (384, 384), "SIGINT": (384, 384), "second SIGINT": (384, 256)}
+    expected["second SIGINT before resume.pt"] = (0, None)
+    assert (summary["global_step"], summary["resume_step"]) == expected[stop]
+
+
 def interrupted_run(tmp_path, monkeypatch, iterations=3, **kw):
     """A tiny PPO_MS run (MS active from its second iteration) stopped after `iterations`, and what
     save_resume() was handed at each save: (learner state, run state), deep copies."""
@@ -1763,7 +1835,8 @@ def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkey
         (["--resume", str(tmp_path / "run"), "--no-ms", "--num-steps=32"], "drop --no-ms --num-steps"),
         (["--resume", str(tmp_path / "truncated")], "not a resume file of ppo_ms.py"),
         (["--resume", str(tmp_path / "foreign")], "not a resume file of ppo_ms.py"),
-        (["--resume", str(tmp_path / "nowhere")], "does not exist"),
+        (["--resume", str(tmp_path / "nowhere")], "nowhere: no such folder"),
+        (["--resume", str(tmp_path)], "resume.pt does not exist: the run finished"),
         (["--resume", str(tmp_path / "run"), "--eval-only", "--checkpoint", "x"], "--resume"),
         (["--output-dir", str(tmp_path), "--run-name", "run", *tiny], "holds a run"),  # never trained over
     ]
@@ -1820,6 +1893,7 @@ def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):
         deadline = time.time() + 600
         while proc.poll() is None and time.time() < deadline:
             if progress.exists() and len(progress.read_text().splitlines()) - 1 >= kill_at:
+                time.sleep(0.02)  # past the row's own writes (summary.json, resume.pt follow it within 1 ms)
                 break
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it was killed"
@@ -1828,6 +1902,7 @@ def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):
     finally:
         proc.kill()
     rows_at_kill = len(load_progress(tmp_path / "killed"))
+    assert_folder_agrees(tmp_path / "killed")["interrupted"]  # no handler ran: the last iteration's summary
     r = run_cli("--resume", str(tmp_path / "killed"), "--no-progress")
     assert r.returncode == 0, r.stderr
     rows = load_progress(tmp_path / "killed")
@@ -1925,7 +2000,8 @@ def test_one_compiled_update_gives_the_eager_weights_within_float32_rounding(lea
     agent, r, args = learning_rollout
     ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
     data = MSDataset(1000, 1)
-    data.record(0, r.obs[:100, 0], np.full((100, agent.act_dim), 0.5, np.float32))
+    for state in r.obs[:100, 0]:
+        data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
     data.end_episode(0, 1.0, 0.0)
     weights = {}
     for mode in ("eager", "compiled", "eager again"):

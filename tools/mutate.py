@@ -85,8 +85,8 @@ MUTANTS = {
         ),
         (
             "Dataset_MS stores unclipped actions",
-            "np.minimum(np.maximum(r.actions[stretch, i], -1.0), 1.0))",
-            "r.actions[stretch, i])",
+            "ms_dataset.record(run.next_obs, policy_action)",
+            "ms_dataset.record(run.next_obs, action)",
         ),
         ("Dataset_MS gate inverted", "if episode_return < threshold or", "if episode_return > threshold or"),
         ("Dataset_MS ignores its bound", "while self.num_pairs > self.max_pairs:", "while False:"),
