@@ -942,9 +942,9 @@ def save_agent(path, agent, ms, args):
         "args": asdict(args),
         "obs_dim": agent.obs_dim,
         "act_dim": agent.act_dim,
+        "low": None if agent.low is None else agent.low.tolist(),
+        "high": None if agent.high is None else agent.high.tolist(),
     }
-    ckpt.update(low=None if agent.low is None else agent.low.tolist())
-    ckpt.update(high=None if agent.high is None else agent.high.tolist())
     if ms is not None:
         ckpt["ms"] = ms.state_dict()
     ckpt.update(code_version())
