@@ -1,7 +1,8 @@
 """The declared statistics of the studies (results/README.md, "The declared tests"), apart from tables,
 figures and page editing: paired differences and their normalisation, the sign-flip test, the stratified
-bootstrap, Holm's correction, and the unpaired comparison of the dynamic threshold. report.py builds its
-tables from these functions; tools/test_report.py checks them against hand computations.
+bootstrap, Holm's correction, and the unpaired comparison of the dynamic threshold. The report's tables
+(tools/reporting/) are built from these functions; tools/test_declared_tests.py checks them against hand
+computations.
 
 One run (one seed, one agent) is the unit. A PPO_MS run and the PPO run of the same env, preset and seed form
 a pair; d = (x_PPO_MS - x_PPO) / (m_e - random_e), m_e PPO's mean over seeds on env e (scale()).
@@ -31,15 +32,6 @@ PRIMARY = ("final_avg_return", "test_mean", "test_best_mean")
 # training return (fixed before its data existed; its own scale would be PPO's clean mean)
 OWN_FAMILY = ("clean_mean",)
 NORMALISED_BY = {"clean_mean": "final_avg_return"}
-# The held-out study's (results/heldout/README.md): the clean test, the final training return and the noisy
-# test in one Holm family, every d divided by PPO's mean final training return minus the random return
-HELDOUT = ("clean_mean", "final_avg_return", "test_mean")
-# A design: (its Holm family of primary tests, {score: the score whose PPO mean divides its d}, the scores
-# tested beside the family, each a family of its own); default: every study before the held-out one
-DESIGNS = {
-    "default": (PRIMARY, NORMALISED_BY, ("auc",) + OWN_FAMILY),
-    "heldout": (HELDOUT, dict.fromkeys(HELDOUT, "final_avg_return"), ()),
-}
 # The declared tests (results/README.md): sign-flip p exact over all 2^n patterns up to EXACT_MAX_PAIRS
 # pairs, else PERMUTATIONS random ones; TEST_RESAMPLES bootstrap resamples; every draw from
 # default_rng(TEST_SEED)
@@ -206,10 +198,10 @@ def primaries(tests, family=PRIMARY):
     return sum(tests.get(s) is not None for s in family)
 
 
-def pooled_tests(groups, name, preset, scores, design="default"):
-    """The declared pooled tests of a paired variant against PPO under a design of DESIGNS: ({score: {env:
-    d}}, {score: test}, {score: Holm-adjusted p})."""
-    family, unit_of, _ = DESIGNS[design]
+def pooled_tests(groups, name, preset, scores, family=PRIMARY, unit_of=NORMALISED_BY):
+    """The declared pooled tests of a paired variant against PPO, Holm over family, each score's d divided by
+    the scale of unit_of's score for it (a study design's: tools/reporting/designs.py): ({score: {env: d}},
+    {score: test}, {score: Holm-adjusted p})."""
     strata = {s: pooled_differences(groups, name, preset, s, unit_score=unit_of.get(s)) for s in scores}
     tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
     return strata, tests, adjusted(tests, family)

@@ -1,8 +1,8 @@
-"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, report.py,
+"""Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, tools/reporting/,
 declared_tests.py or run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
 87 mutants: 71 in ppo_ms.py (Eq. 4.1-4.5, Dataset_MS, GAE and bootstrapping, the scalers, the update's
 arithmetic, the flags' checks, the saved agent, the noisy test, and --resume, the run folder and the test's
-records), 11 in report.py, 4 in declared_tests.py, 1 in run_all.sh.
+records), 11 in tools/reporting/, 4 in declared_tests.py, 1 in run_all.sh.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
     python tools/mutate.py --only 3 7                           # some of them
@@ -10,7 +10,8 @@ records), 11 in report.py, 4 in declared_tests.py, 1 in run_all.sh.
 
 Each mutant is a copy of the repository in a temporary folder with one line changed (two, where `ruff
 format` split one statement over lines); the tests of that file run there with `pytest -x` (stop at the
-first failure): test_ppo_ms.py minus its slowest CLI tests for ppo_ms.py, test_report.py for the others.
+first failure): test_ppo_ms.py minus its slowest CLI tests for ppo_ms.py, the tooling's (TOOLING_TESTS)
+for the tooling's, test_report.py for run_all.sh's.
 Each verdict names the first test that failed; `ERROR test_x.py` there means the mutant broke the import,
 not the behaviour. A mutant whose line is not in its file exactly once is refused before anything runs.
 The suite must pass unmutated first: one that fails catches every mutant.
@@ -313,7 +314,14 @@ MUTANTS = {
         ),
         ("--resume lets other flags through (and drops them)", "if others:", "if False:"),
     ],
-    "tools/report.py": [
+    "tools/reporting/runs.py": [
+        (
+            "the early-stopped test reads the final agent's eval files",
+            'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval_best")',
+            'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval")',
+        ),
+    ],
+    "tools/reporting/aggregates.py": [
         (
             "the IQM's CI is a 50% interval",
             '{"x": x}, interquartile_mean, reps=BOOTSTRAP_REPS)',
@@ -324,6 +332,8 @@ MUTANTS = {
             '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS)',
             '{"p": (x, y)}, probability_of_improvement, reps=BOOTSTRAP_REPS, confidence_interval_size=0.5)',
         ),
+    ],
+    "tools/reporting/groups.py": [
         (
             "the factor pick's tie goes to the smaller factor",
             "return max(f for f, m in means.items() if m >= top - TIE)",
@@ -340,25 +350,12 @@ MUTANTS = {
             'return round(run["ms_threshold"] / best, 2) if best else None',
         ),
         (
-            "pick-factor accepts a missing factor",
-            "if len(by_factor.get(f, [])) < need",
-            "if f in by_factor and len(by_factor[f]) < need",
-        ),
-        (
             "the factor runs of an env mix its presets",
             "runs = [r for (e, _, p), g in groups.items() if (e, p) == (env, preset) for r in g]",
             "runs = [r for (e, _, p), g in groups.items() if e == env for r in g]",
         ),
-        (
-            "pick-factor without --expect-seeds accepts a factor short of the fullest",
-            "need = a.expect_seeds or max((len(rs) for rs in by_factor.values()), default=1)",
-            "need = a.expect_seeds or 1",
-        ),
-        (
-            "the early-stopped test reads the final agent's eval files",
-            'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval_best")',
-            'run["eval_best"], run["eval_best_returns"] = noisy_test(folder, "eval")',
-        ),
+    ],
+    "tools/reporting/tables.py": [
         (
             "the early-stopping table's PPO_MS columns swapped",
             # the two cells are on lines of their own since `ruff format`: the swap spans both
@@ -370,6 +367,18 @@ MUTANTS = {
             "for name in dict.fromkeys([*NAMES, *sorted({k[1] for k in groups})]):  "
             "# every method of the study",
             "for name in NAMES:",
+        ),
+    ],
+    "tools/reporting/cli.py": [
+        (
+            "pick-factor accepts a missing factor",
+            "if len(by_factor.get(f, [])) < need",
+            "if f in by_factor and len(by_factor[f]) < need",
+        ),
+        (
+            "pick-factor without --expect-seeds accepts a factor short of the fullest",
+            "need = a.expect_seeds or max((len(rs) for rs in by_factor.values()), default=1)",
+            "need = a.expect_seeds or 1",
         ),
     ],
     "tools/declared_tests.py": [
@@ -403,11 +412,30 @@ MUTANTS = {
         ),
     ],
 }
+# The tooling's tests: the declared tests' and the rooms' first (each file takes seconds), then the command
+# line's and run_all.sh's
+TOOLING_TESTS = [
+    "tools/test_declared_tests.py",
+    *(
+        f"tools/test_reporting_{room}.py"
+        for room in (
+            "runs",
+            "aggregates",
+            "groups",
+            "designs",
+            "comparisons",
+            "tables",
+            "figures",
+            "pages",
+            "front",
+        )
+    ),
+    "tools/test_report.py",
+]
 SLOW = "not sigint and not through_the_cli and not end_to_end and not readme"
 TESTS = {
     "ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"],
-    "tools/report.py": ["tools/test_report.py"],
-    "tools/declared_tests.py": ["tools/test_report.py"],
+    **dict.fromkeys([path for path in MUTANTS if path.startswith("tools/")], TOOLING_TESTS),
     "run_all.sh": ["tools/test_report.py"],
 }
 FILES = ["ppo_ms.py", "test_ppo_ms.py", "tools", "run_all.sh", "README.md", "results"]

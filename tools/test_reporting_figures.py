@@ -1,0 +1,49 @@
+"""Tests of tools/reporting/figures.py: the penalty figure with and without its mean-gap column, Fig. 3,
+Fig. 7 and the early-stopped agents' violins."""
+
+import pytest
+from fake_studies import factor_study, fake_group, write_early_stopped_test
+from reporting.figures import budget_label, draw_figures, mean_band
+from reporting.runs import load_runs
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def test_penalty_figure_with_and_without_the_mean_gap_column(tmp_path):
+    fake_group(tmp_path / "runs", "Hopper-v4", "ppo_ms", [1.0, 2.0])
+    fake_group(tmp_path / "runs", "Ant-v4", "ppo_ms", [1.0, 2.0], penalty_mean_gap=False)
+    runs, _ = load_runs(str(tmp_path / "runs"))
+    hopper = [r for r in runs if r["env_id"] == "Hopper-v4"]
+    assert mean_band(hopper, "penalty_mean_gap")[1][0] == pytest.approx(0.05)
+    assert mean_band([r for r in runs if r["env_id"] == "Ant-v4"], "penalty_mean_gap") is None
+    (tmp_path / "out").mkdir()
+    draw_figures(runs, str(tmp_path / "out"))
+    assert (tmp_path / "out" / "penalty.png").stat().st_size > 0
+
+
+def test_fig_3_fig_7_and_the_early_stopped_violins_are_drawn(tmp_path):
+    factor_study(
+        tmp_path / "tune",
+        {0.2: 10.0, 0.5: 30.0, 0.8: 30.0, 0.9: 20.0},
+        {0.2: 50.0, 0.5: 40.0, 0.8: -10.0, 0.9: 0.0},
+    )
+    (tmp_path / "tune_out").mkdir()
+    draw_figures(load_runs(str(tmp_path / "tune"))[0], str(tmp_path / "tune_out"))
+    greedy, standard = tmp_path / "greedy", tmp_path / "standard"
+    fake_group(greedy, "Hopper-v4", "ppo", [100.0, 200.0], preset="greedy", total_timesteps=1500000)
+    fake_group(greedy, "Hopper-v4", "ppo_ms", [150.0, 250.0], preset="greedy", total_timesteps=1500000)
+    for run_dir in greedy.iterdir():
+        write_early_stopped_test(run_dir, [300.0, 310.0])
+    fake_group(standard, "Hopper-v4", "ppo", [100.0, 150.0], total_timesteps=1000000, code_sha256="0ther")
+    (tmp_path / "greedy_out").mkdir()
+    draw_figures(
+        load_runs(str(greedy))[0],
+        str(tmp_path / "greedy_out"),
+        baseline=load_runs(str(standard))[0],
+    )
+    assert (tmp_path / "tune_out" / "sweep.png").stat().st_size > 20000
+    assert not (tmp_path / "tune_out" / "violins_best.png").exists()
+    for name in ("greedy_vs_standard.png", "violins_best.png", "curves.png"):
+        assert (tmp_path / "greedy_out" / name).stat().st_size > 10000
+    assert not (tmp_path / "greedy_out" / "sweep.png").exists()
+    assert budget_label(load_runs(str(standard))[0], "PPO") == "PPO, 1M steps, ppo_ms.py 0ther"
