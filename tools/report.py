@@ -19,6 +19,7 @@ seed, with the declared tests (declared_tests.py; results/README.md); from Pytho
 
 # The entry only: the code is the package tools/reporting/, one room a file (its __init__.py maps them)
 from reporting.cli import main as command_line
+from reporting.measures import act_check  # noqa: F401  (from Python: act_check(agent, env_id))
 from reporting.pages import report  # noqa: F401  (from Python: report(runs_dir, out_dir))
 
 
