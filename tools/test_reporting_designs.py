@@ -7,9 +7,10 @@ import os
 import shutil
 import subprocess
 
+import declared_tests
 import numpy as np
 import pytest
-from declared_tests import RANDOM_RETURN, holm, sign_flip_p
+from declared_tests import RANDOM_RETURN, sign_flip_p
 from fake_studies import (
     HELDOUT_ENVS,
     HELDOUT_PRIMARY,
@@ -168,7 +169,9 @@ def test_the_clean_test_is_a_family_of_its_own_normalised_by_ppos_training_retur
     assert cells[6] == cells[7] == fmt_p(sign_flip_p(d))  # its own family: p = Holm p
     train, noisy = (row(lines, SCORES[s], "primary", PRIMARY) for s in ("final_avg_return", "test_mean"))
     ps = [float(c[6]) for c in (train, noisy)]
-    assert [float(c[7]) for c in (train, noisy)] == pytest.approx(holm(ps), abs=1e-4)  # over two
+    assert [float(c[7]) for c in (train, noisy)] == pytest.approx(
+        declared_tests.holm(ps), abs=1e-4
+    )  # over two
     assert any(
         line.startswith("| Wilcoxon signed-rank, d | clean-test mean |")
         for line in section(lines, ROBUSTNESS)
