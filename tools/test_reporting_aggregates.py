@@ -4,6 +4,7 @@ against a plain-numpy stratified bootstrap."""
 import numpy as np
 import pytest
 from fake_studies import PAIRED_FINAL, PAIRED_TEST, TABLE2, fake_group, iqm, numpy_bootstrap, report_of, row
+from reporting import aggregates
 from reporting.aggregates import improvement, interquartile_mean, iqm_ci, probability_of_improvement
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -74,7 +75,7 @@ def test_iqm_and_improvement_cis_against_a_numpy_stratified_bootstrap():
         )
 
     both = [x[:, 0], x[:, 1], y[:, 0], y[:, 1]]  # x and y resampled independently, env by env
-    point, ci = improvement(x, y)
+    point, ci = aggregates.improvement(x, y)  # the room's, not the helper above
     assert point == pytest.approx(improvement(both))
     assert ci == pytest.approx(numpy_bootstrap(both, improvement), abs=0.05)
     assert not ci == pytest.approx(numpy_bootstrap(both, improvement, size=0.5), abs=0.05)
