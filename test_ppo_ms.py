@@ -1839,7 +1839,9 @@ def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkey
         (["--resume", str(tmp_path)], "resume.pt does not exist: the run finished"),
         (["--resume", str(tmp_path / "run"), "--eval-only", "--checkpoint", "x"], "--resume"),
         (["--output-dir", str(tmp_path), "--run-name", "run", *tiny], "holds a run"),  # never trained over
+        (["--output-dir", str(tmp_path), "--run-name", "done", *tiny], "holds a run (summary.json)"),
     ]
+    ppo_ms.train(tiny_args(tmp_path, run_name="done", total_timesteps=128))  # a finished run: no resume.pt
     for flags, words in cases:
         with pytest.raises(SystemExit) as exit_info:
             ppo_ms.main(flags)

@@ -284,6 +284,94 @@ MUTANTS = {
         ),
         ("--resume lets other flags through (and drops them)", "if others:", "if False:"),
     ],
+    # stops, --resume and the records, against the tests of that code (mutate.py's TESTS)
+    "ppo_ms.py (stops, resume, records)": [
+        ("a resume restores no weights", 'learner.load_state(state["learner"])', "pass"),
+        ("a resume forgets the run's counters", 'vars(run).update(state["run"])', "pass"),
+        (
+            "a resume forgets Dataset_MS",
+            'self.ms_dataset.episodes = deque(state["ms_dataset"])',
+            "self.ms_dataset.episodes = deque()",
+        ),
+        (
+            "a resume miscounts Dataset_MS's pairs",
+            "self.ms_dataset.num_pairs = sum(len(states) for _, states, _ in self.ms_dataset.episodes)",
+            "self.ms_dataset.num_pairs = 0",
+        ),
+        (
+            "a resume forgets the reward scaler",
+            'self.reward_scaler.count = state["reward_scaler"]',
+            "self.reward_scaler.count = 0.0, 1.0, 1e-4",  # the statistics of a new scaler
+        ),
+        ("a resume forgets numpy's generator", "np.random.set_state(numpy_rng)", "pass"),
+        ("a resume forgets torch's generator", "torch.set_rng_state(torch_rng)", "pass"),
+        ("a resume is not recorded in summary.json", "run.resumed_at.append(resumed_step)", "pass"),
+        (
+            "resume.pt holds no length of progress.csv",
+            "save_resume(run_dir, iteration, learner, run, args, progress_file.tell())",
+            "save_resume(run_dir, iteration, learner, run, args, 0)",
+        ),
+        ("--resume reads a foreign resume.pt", 'if state["format"] != RESUME_FORMAT:', "if False:"),
+        (
+            "--resume of a missing folder says resume.pt is missing",
+            "if not os.path.isdir(run_dir):",
+            "if False:",
+        ),
+        (
+            "--eval-only --eval-noise none guards eval.json, not eval_clean.json",
+            'record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")',
+            'record = os.path.join(run_dir, "eval.json")',
+        ),
+        ("a failed test leaves its folder behind", "shutil.rmtree(created, ignore_errors=True)", "pass"),
+        (
+            "a finished run's folder is trained over (only resume.pt refused)",
+            'for kept in ("summary.json", "resume.pt"):',
+            'for kept in ("resume.pt",):',
+        ),
+        (
+            "the first Ctrl-C stops at once",
+            "if stop and signum == signal.SIGINT:",
+            "if signum == signal.SIGINT:",
+        ),
+        ("a second Ctrl-C waits for the iteration's end", "raise KeyboardInterrupt", "stop.append(signum)"),
+        (
+            "SIGTERM is not handled",
+            "for s in (signal.SIGINT, signal.SIGTERM)}",
+            "for s in (signal.SIGINT,)}",
+        ),
+        (
+            "a stop saves no resume.pt",
+            "if stop or iteration % args.save_every == 0:",
+            "if iteration % args.save_every == 0:",
+        ),
+        ("the caller's handlers are not given back", "signal.signal(signum, handler)", "pass"),
+        ("summary.json names an older resume.pt", "resume_step = run.global_step", "pass"),
+        (
+            "summary.json written only at the start and the end",
+            "summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt",
+            "pass",
+        ),
+        (
+            "a finished run's summary.json says interrupted",
+            "summary = save_summary(interrupted=False)",
+            "summary = save_summary(interrupted=True)",
+        ),
+        (
+            "an interrupted run exits 0",
+            "sys.exit(130)  # as a shell reports Ctrl-C; the run's files are saved",
+            "sys.exit(0)",
+        ),
+        (
+            "a flag tyro cannot read prints tyro's box",
+            'raise UsageError(" ".join(message) + " (see --help)") from None',
+            "raise",
+        ),
+        (
+            "--resume's bar counts the resumed steps as this process's",
+            "initial=done_steps",
+            "initial=0",
+        ),
+    ],
     "tools/reporting/runs.py": [
         (
             "the early-stopped test reads the final agent's eval files",

@@ -1,8 +1,9 @@
 """Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, tools/reporting/,
 declared_tests.py or run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
-88 mutants (tools/mutants.py): 72 in ppo_ms.py (Eq. 4.1-4.5, Dataset_MS, GAE and bootstrapping, the
+113 mutants (tools/mutants.py): 72 in ppo_ms.py (Eq. 4.1-4.5, Dataset_MS, GAE and bootstrapping, the
 scalers, the update's arithmetic, the flags' checks, the saved agent, the noisy test, and --resume, the run
-folder and the test's records), 11 in tools/reporting/, 4 in declared_tests.py, 1 in run_all.sh.
+folder and the test's records), 25 more in its stops, --resume and records run against those tests (the CLI
+and signal ones too), 11 in tools/reporting/, 4 in declared_tests.py, 1 in run_all.sh.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
     python tools/mutate.py --only 3 7                           # some of them
@@ -54,8 +55,14 @@ TOOLING_TESTS = [
     "tools/test_report.py",
 ]
 SLOW = "not sigint and not through_the_cli and not end_to_end and not readme"
+# The tests of the stop, resume and record code, its CLI and signal tests included; --compile's left out
+STOPS = (
+    "(resume or stop or sigint or sigterm or killed or eval_only or bad_input or capture_video_without or "
+    "progress_bar or exception) and not compile"
+)
 TESTS = {
     "ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"],
+    "ppo_ms.py (stops, resume, records)": ["-k", STOPS, "test_ppo_ms.py"],
     **dict.fromkeys([path for path in MUTANTS if path.startswith("tools/")], TOOLING_TESTS),
     "run_all.sh": ["tools/test_report.py"],
 }
@@ -75,7 +82,8 @@ def repository_files():
 def refused(chosen):
     """Why each chosen mutant cannot run: its line is not in its file exactly once, or it changes nothing."""
     why = []
-    for k, (path, description, old, new) in chosen:
+    for k, (group, description, old, new) in chosen:
+        path = group.split(" ")[0]  # a group of a file's mutants: "file (what they are about)"
         count = open(os.path.join(HERE, path)).read().count(old)
         if count != 1 or old == new:
             why.append(
@@ -86,8 +94,9 @@ def refused(chosen):
     return why
 
 
-def run_mutant(path, old, new):
-    """(caught, by): True if the suite catches the mutant, and the first test that failed on it."""
+def run_mutant(group, old, new):
+    """(caught, by): True if the group's tests catch the mutant, and the first test that failed on it."""
+    path = group.split(" ")[0]
     with tempfile.TemporaryDirectory() as tmp:
         for name in repository_files():
             source = os.path.join(HERE, name)
@@ -102,7 +111,7 @@ def run_mutant(path, old, new):
         with open(target, "w") as f:
             f.write(source.replace(old, new))
         env = {"OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", **os.environ}
-        command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS[path]]
+        command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS[group]]
         try:
             r = subprocess.run(command, cwd=tmp, capture_output=True, text=True, timeout=900, env=env)
         except subprocess.TimeoutExpired:  # the suite, which takes a minute or two, hung on the bug: caught
