@@ -1810,9 +1810,21 @@ def test_the_resume_file_holds_the_learner_bit_for_bit(tmp_path, monkeypatch):
 
 
 def test_a_resumed_run_goes_on_with_ms_active_and_every_iteration_once(tmp_path, monkeypatch, capsys):
+    """...from the very state resume.pt holds: the learner its first resumed iteration starts with is it."""
     interrupted_run(tmp_path, monkeypatch)
+    saved = torch.load(tmp_path / "run" / "resume.pt", weights_only=False)
+    real_iteration, started_with = ppo_ms.run_iteration, []
+
+    def watched_iteration(iteration, num_iterations, envs, learner, run, *rest):
+        if not started_with:
+            started_with.append((copy.deepcopy(learner.state()), run.global_step, list(run.returns)))
+        return real_iteration(iteration, num_iterations, envs, learner, run, *rest)
+
+    monkeypatch.setattr(ppo_ms, "run_iteration", watched_iteration)
     ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress"])
     assert "resumed from step 384" in capsys.readouterr().out
+    learner, step, returns = started_with[0]
+    assert equal_states(learner, saved["learner"]) and step == 384 and returns == saved["run"]["returns"]
     rows = load_progress(tmp_path / "run")
     assert [int(r["global_step"]) for r in rows] == [128 * k for k in range(1, 9)]
     assert [r["ms_active"] for r in rows] == ["0"] + ["1"] * 7
