@@ -1817,14 +1817,16 @@ def test_a_resumed_run_goes_on_with_ms_active_and_every_iteration_once(tmp_path,
 
     def watched_iteration(iteration, num_iterations, envs, learner, run, *rest):
         if not started_with:
-            started_with.append((copy.deepcopy(learner.state()), run.global_step, list(run.returns)))
+            state = copy.deepcopy(learner.state())
+            started_with.append((state, run.global_step, list(run.returns), len(learner.ms_dataset)))
         return real_iteration(iteration, num_iterations, envs, learner, run, *rest)
 
     monkeypatch.setattr(ppo_ms, "run_iteration", watched_iteration)
     ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress"])
     assert "resumed from step 384" in capsys.readouterr().out
-    learner, step, returns = started_with[0]
+    learner, step, returns, pairs = started_with[0]
     assert equal_states(learner, saved["learner"]) and step == 384 and returns == saved["run"]["returns"]
+    assert pairs == sum(len(states) for _, states, _ in saved["learner"]["ms_dataset"]) > 0
     rows = load_progress(tmp_path / "run")
     assert [int(r["global_step"]) for r in rows] == [128 * k for k in range(1, 9)]
     assert [r["ms_active"] for r in rows] == ["0"] + ["1"] * 7
