@@ -987,6 +987,7 @@ def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
     stats.update(trained_code_sha256=trained_by, machine=machine())
     test = "clean" if args.eval_noise == "none" else "noisy"
     name = os.path.join(run_dir, "eval_clean" if test == "clean" else "eval")
+    os.makedirs(run_dir, exist_ok=True)  # only now, with a record to write: a failed test leaves no folder
     with open(name + ".csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(("episode", "return", "length"))
@@ -1025,18 +1026,8 @@ def evaluate_checkpoint(args):
     record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")
     if os.path.exists(record) and not args.overwrite:
         raise UsageError(f"{record} exists: pass --overwrite to replace it, or test into another folder")
-    created = os.path.abspath(run_dir)  # the outermost folder this test creates, removed again if it fails
-    while not os.path.exists(os.path.dirname(created)):
-        created = os.path.dirname(created)
-    created = None if os.path.exists(created) else created
-    os.makedirs(run_dir, exist_ok=True)
     torch.set_num_threads(args.torch_threads)  # --compile has nothing to compile here: one state at a time
-    try:
-        return run_evaluation(agent, args, env_id, run_dir, trained_by)
-    except BaseException:  # a failed test leaves no folder of its own behind
-        if created:
-            shutil.rmtree(created, ignore_errors=True)
-        raise
+    return run_evaluation(agent, args, env_id, run_dir, trained_by)
 
 
 # ----------------------------------------------------------------------------- --compile
@@ -1205,10 +1196,7 @@ def train(args):
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
     batch_size = args.num_steps * args.num_envs
     num_iterations = args.total_timesteps // batch_size
-    if args.ms:
-        threshold, threshold_source = fixed_threshold(args)
-    else:
-        threshold, threshold_source = None, "none, MS is off (--no-ms)"
+    threshold, threshold_source = fixed_threshold(args) if args.ms else (None, "none, MS is off (--no-ms)")
     warmup_s = None
     if args.compile:  # before the run folder: a failed compile leaves nothing behind
         print("--compile: warming up torch.compile on throwaway data ...", flush=True)

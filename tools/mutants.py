@@ -322,7 +322,12 @@ MUTANTS = {
             'record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")',
             'record = os.path.join(run_dir, "eval.json")',
         ),
-        ("a failed test leaves its folder behind", "shutil.rmtree(created, ignore_errors=True)", "pass"),
+        (
+            "the test's folder is made before the test (a failed one leaves it behind)",
+            "    return run_evaluation(agent, args, env_id, run_dir, trained_by)",
+            "    return os.makedirs(run_dir, exist_ok=True) or run_evaluation("
+            "agent, args, env_id, run_dir, trained_by)",
+        ),
         (
             "a finished run's folder is trained over (only resume.pt refused)",
             'for kept in ("summary.json", "resume.pt"):',
