@@ -272,8 +272,10 @@ def test_heldout_robustness_rows_leave_each_env_out(tmp_path):
     assert row(lines, "final average training return", "Swimmer-v5 left out")[4] == "mean of d +0.02"
 
 
-# sha256 of existing_fake_study's results.md (no figures) as report.py wrote it before the held-out design
-DEFAULT_RESULTS_MD = "d3120b6e3576d03fa23a9d83db05b5bf48891ddcdf95182af2b841c2fa0c7170"
+# sha256 of existing_fake_study's results.md (no figures) as report.py wrote it before the held-out design,
+# but for two changes since, checked line by line against it: the header's scores (the clean test) and
+# "bit for bit on one machine", and the pairing check's list of the pairs apart with their machines
+DEFAULT_RESULTS_MD = "7a1f6e2528672cfb5585d8e0a0e5f421d92207003278df4ebf6a9653c8f8b13c"
 
 
 def test_the_default_design_writes_the_results_md_it_wrote_before_the_heldout_design(tmp_path):

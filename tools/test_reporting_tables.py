@@ -126,13 +126,25 @@ def test_pairing_check_flags_a_pair_that_parts_before_ms_activates(tmp_path):
     write_fake_run(root, "Hopper-v4", "ppo", 4, 5.0, [1.0, 5.0, 2.0], [5.0])  # never active, identical
     write_fake_run(root, "Hopper-v4", "ppo_ms", 4, 5.0, [1.0, 5.0, 2.0], [5.0], ms_active_from_step=None)
     write_fake_run(root, "Hopper-v4", "ppo", 5, 5.0, [1.0, 5.0, 2.0], [5.0])  # never active, differs
-    write_fake_run(root, "Hopper-v4", "ppo_ms", 5, 5.0, [1.0, 5.0, 2.5], [5.0], ms_active_from_step=None)
+    cpu = {"cpu": "AMD EPYC", "cores": 2, "torch": "2.13.0+cpu"}  # its record names its machine
+    write_fake_run(
+        root, "Hopper-v4", "ppo_ms", 5, 5.0, [1.0, 5.0, 2.5], [5.0], ms_active_from_step=None, machine=cpu
+    )
     lines = report_of(root, tmp_path / "out")
     cells = row(
         lines, "Hopper-v4", "PPO_MS", "## Pairing check: PPO_MS's progress.csv against PPO's of the same seed"
     )
     assert cells[3] == "2 of 5"
     assert cells[4] == "s1: 2000 (1000), s2: 2000 (2000), s3: 2000 (3000), s4: none (never), s5: 3000 (never)"
+    # the pairs that part before MS activated (s2, s3, s5), each with the machines their records name
+    pairing = section(lines, "## Pairing check: PPO_MS's progress.csv against PPO's of the same seed")
+    apart = [line for line in pairing if line.startswith("- ")]
+    unnamed = "a machine its record does not name"
+    assert apart == [
+        f"- Hopper-v4 PPO_MS s2: PPO_MS on {unnamed}; PPO on {unnamed}",
+        f"- Hopper-v4 PPO_MS s3: PPO_MS on {unnamed}; PPO on {unnamed}",
+        f"- Hopper-v4 PPO_MS s5: PPO_MS on AMD EPYC, 2 cores, torch 2.13.0+cpu; PPO on {unnamed}",
+    ]
     runs, _ = load_runs(str(root))
     ms4 = next(r for r in runs if r["exp_name"] == "ppo_ms" and r["seed"] == 4)
     assert first_difference(ms4, {"progress": ms4["progress"][:2]}) == 3000  # a shorter base run

@@ -73,11 +73,13 @@ def summary_lines(root=ROOT):
     rows = study_tests(groups_by_study)
     overall = holm([t["p"] for *_, t, _ in rows])
     lines = [
-        "d: PPO_MS minus PPO of the same env and seed, divided by PPO's mean minus the random return on "
-        "the env (the clean test, and every test of the held-out study: by PPO's mean final training return "
-        "minus the random return), pooled over the study's envs; 0 is no effect, +1 is as much again as "
-        "PPO's score above random. A test passes when its Holm-adjusted p (over the study's primary "
-        "tests) is below 0.05. The largest env's share above 100%: the other envs' pairs pull the other way.",
+        "d: for each env and seed, PPO_MS's score minus PPO's, divided by how far PPO's mean score on "
+        "that env lies above a random policy's (for the clean test, and for every test of the held-out "
+        "study, PPO's mean final training return above the random return instead); the study's d pools "
+        "its envs. d = 0: no difference; d = +1: PPO_MS gains as much again as PPO's score above random. "
+        "A test passes when its Holm-adjusted p (over the study's primary tests) is below 0.05. An env's "
+        "share of the sum of d above 100% means the other envs' differences, taken together, went the "
+        "other way.",
         "",
         *header(
             "study",
@@ -96,8 +98,8 @@ def summary_lines(root=ROOT):
         lines.append(
             f"| [{study}]({page}) | {CLAIMS[s]} | {SHORT[s]}: {MEASURES[s]} | "
             f"{interval(t['mean'], t['ci'], 2, '+')} | {t['above']} of {t['n']} | {fmt_p(p_holm)} | "
+            f"{'exploratory (its rule was set after its records were read); ' * (study in AFTER_READING)}"
             f"{outcome(p_holm, t['mean'], 'PPO_MS')}"
-            f"{' (rule fixed after reading)' * (study in AFTER_READING)}"
             f" | {fmt_p(p_all)} | {env} {share:.0%} |"
         )
     lines += [

@@ -48,6 +48,8 @@ def budget_line(runs):
 def intro_lines(runs, unfinished, design):
     """results.md's opening: the code versions, the budget, what each score is and where the tests are
     declared."""
+    clean = any(r.get("clean_mean") is not None for r in runs)
+    clean_test = " and the clean-test mean (the same agent on the env's own states)" if clean else ""
     return version_lines(runs) + [
         "",
         budget_line(runs),
@@ -57,14 +59,16 @@ def intro_lines(runs, unfinished, design):
             "is the unit): the final average training return (the mean return of the last 10 training "
             "episodes: the behaviour policy's, its actions sampled with the schedule's fixed std and, for "
             "PPO_MS once MS is active, a share 1 - p of them from MS), the learning curve's AUC (the mean of "
-            "progress.csv's episodic_return over every iteration that has one) and the noisy-test mean (the "
-            f"agent alone, its mean action, MS dropped). Groups of {MIN_SEEDS}+ seeds: IQM and 95% "
+            "progress.csv's episodic_return over every iteration that has one)"
+            f"{',' if clean else ' and'} the noisy-test mean (the agent alone, its mean action, MS "
+            f"dropped, on noisy states){clean_test}. Groups of {MIN_SEEDS}+ seeds: IQM and 95% "
             f"stratified-bootstrap CI over seeds (rliable, {BOOTSTRAP_REPS} resamples, seed "
-            f"{BOOTSTRAP_SEED}); smaller groups: the mean and each seed's value. Seeds: runs with the score, "
-            "of those expected. A PPO_MS run with the fixed threshold equals PPO's of its seed bit for bit "
-            "until MS activates (results.md's pairing check tests it): they are analysed as pairs. PPO_MS "
-            "dynamic's runs share only their first iteration with PPO's, so they are not pairs and get "
-            f"unpaired statistics. The primary tests and the rule for every row: {DESIGNS[design].page}, "
+            f"{BOOTSTRAP_SEED}); smaller groups: the mean and each seed's value. Seeds: runs with the "
+            "score, of those expected. A PPO_MS run with the fixed threshold is the PPO run of its seed "
+            "until MS activates, bit for bit on one machine (results.md's pairing check shows where it "
+            "held): they are analysed as pairs. PPO_MS dynamic's runs share only their first iteration "
+            "with PPO's, so they are not pairs and get unpaired statistics. The primary tests and the "
+            f"rule for every row: {DESIGNS[design].page}, "
             '"The declared tests"; per-env rows are descriptive.'
         ),
     ]

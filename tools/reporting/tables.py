@@ -164,6 +164,7 @@ def pairing_table(groups):
         "(MS active from) |",
         "|-|-|-|-|",
     ]
+    apart = []  # the pairs that differ before MS activated
     for key, g in groups.items():
         base = {r["seed"]: r for r in groups.get(base_of(key), [])}
         pairs = [(r, base[r["seed"]]) for r in g if r["seed"] in base and r["progress"]]
@@ -172,10 +173,25 @@ def pairing_table(groups):
         cells, same = [], 0
         for r, b in pairs:
             diff, active = first_difference(r, b), r["ms_active_from_step"]
-            same += diff is None or (active is not None and diff > active)
+            held = diff is None or (active is not None and diff > active)
+            same += held
             cells.append(f"s{r['seed']}: {diff or 'none'} ({'never' if active is None else active})")
+            if not held:  # the same code and seed differ before MS: most likely two machines' rounding
+                pair = f"{key[0]} {label(*key[1:])} s{r['seed']}"
+                apart.append(f"{pair}: PPO_MS on {machine_of(r)}; PPO on {machine_of(b)}")
         lines.append(f"| {key[0]} | {label(*key[1:])} | {same} of {len(pairs)} | {', '.join(cells)} |")
+    if apart:
+        lines += ["", "The pairs that differ before MS activated, and the machines their records name:", ""]
+        lines += [f"- {line}" for line in apart]
     return lines if len(lines) > 2 else []
+
+
+def machine_of(run):
+    """The CPU, core count and torch version a run's summary.json names, if it names them."""
+    m = run.get("machine")
+    return (
+        f"{m['cpu']}, {m['cores']} cores, torch {m['torch']}" if m else "a machine its record does not name"
+    )
 
 
 def early_stopping_table(groups):
