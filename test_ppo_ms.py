@@ -2000,6 +2000,13 @@ def test_eval_only_tests_into_a_new_folder_and_replaces_a_record_only_with_overw
     assert (checkpoint.parent / "eval.json").read_text() == record
     ppo_ms.main([*beside, "--eval-seed", "7", "--overwrite"])
     assert json.loads((checkpoint.parent / "eval.json").read_text())["eval_seed"] == 7
+    # each test guards its own record: the clean test beside a noisy one, then not over itself
+    ppo_ms.main([*beside, "--eval-noise", "none"])
+    clean = (checkpoint.parent / "eval_clean.json").read_text()
+    with pytest.raises(SystemExit) as exit_info:
+        ppo_ms.main([*beside, "--eval-noise", "none", "--eval-seed", "7"])
+    assert exit_info.value.code == 2 and "eval_clean.json exists" in capsys.readouterr().err
+    assert (checkpoint.parent / "eval_clean.json").read_text() == clean
 
 
 # ----------------------------------------------------------------------------- --compile
