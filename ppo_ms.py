@@ -29,7 +29,8 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
-from functools import partial
+from importlib.metadata import version
+from itertools import takewhile
 from pathlib import Path
 from typing import Literal
 
@@ -39,6 +40,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import tyro
+from tqdm import tqdm
 
 # Eq. 5.1's PPO_BestReturn per env, used without --ms-threshold, --ppo-best-return or dynamic mode:
 # the median of 5 --no-ms runs' best episodes at the paper's 5M steps (README, "The threshold table").
@@ -130,9 +132,8 @@ def penalty(actor_mean, actions, behavior_mean):
 
 
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
-    """GAE over [T, N] arrays. next_values[t] is V of the state step t reached: the caller (prepare_batch)
-    sets it to 0 where that state is terminal, to V(final state) where a time limit cut. dones[t] cuts the
-    sum."""
+    """GAE over [T, N] arrays; dones[t] cuts the sum. next_values[t] is V of the state step t reached: the
+    caller (prepare_batch) sets it to 0 where that state is terminal, to V(final state) at a time limit."""
     advantages = np.zeros_like(rewards)
     last = np.zeros_like(rewards[0])
     for t in reversed(range(len(rewards))):
@@ -286,24 +287,21 @@ class MSDataset:
 # ----------------------------------------------------------------------------- envs
 def make_envs(env_id, num_envs, seed, **make_kwargs):
     envs = [gym.make(env_id, **make_kwargs) for _ in range(num_envs)]
-    first_obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    return envs, first_obs
+    return envs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])  # the first obs
 
 
 def step_envs(envs, env_actions):
     """Step every env; an ended episode resets in the same step, its last obs in `final_obs` {env: obs}.
     Returns (obs, rewards, terminations, truncations, final_obs)."""
-    obs, rewards, terminations, truncations, final_obs = [], [], [], [], {}
+    steps, final_obs = [], {}
     for i, (env, action) in enumerate(zip(envs, env_actions)):
-        o, r, term, trunc, _ = env.step(action)
+        obs, reward, term, trunc, _ = env.step(action)
         if term or trunc:
-            final_obs[i] = o
-            o = env.reset()[0]
-        obs.append(o)
-        rewards.append(r)
-        terminations.append(term)
-        truncations.append(trunc)
-    return np.array(obs), np.array(rewards), np.array(terminations), np.array(truncations), final_obs
+            final_obs[i] = obs
+            obs = env.reset()[0]
+        steps.append((obs, reward, term, trunc))
+    obs, rewards, terminations, truncations = (np.array(column) for column in zip(*steps))
+    return obs, rewards, terminations, truncations, final_obs
 
 
 class RewardScaler:
@@ -333,8 +331,7 @@ def to_env_action(policy_action, low, high):
 def std_params(args):
     """Table 1's (std_init, decay_rate, decay_freq, std_min) of the preset, with any flag given instead."""
     given = (args.std_init, args.std_decay_rate, args.std_decay_freq, args.std_min)
-    preset = STD_PRESETS[args.std_preset]
-    return tuple(p if g is None else g for g, p in zip(given, preset))
+    return tuple(p if g is None else g for g, p in zip(given, STD_PRESETS[args.std_preset]))
 
 
 # ----------------------------------------------------------------------------- training: Alg. 1's two phases
@@ -382,10 +379,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
     noise = torch.randn((T, N, agent.act_dim)).numpy()
-    if ms:
-        use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy()
-    else:
-        use_agent = np.ones((T, N), bool)
+    use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms else np.ones((T, N), bool)
     r = Rollout(
         obs=np.zeros((T, N, agent.obs_dim), np.float32),
         actions=np.zeros((T, N, agent.act_dim), np.float32),
@@ -527,7 +521,6 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minib
     loss_fn: minibatch_loss, or its compiled form (--compile)."""
     batch_size, act_dim = b["actions"].shape
     minibatch_size = batch_size // args.num_minibatches
-    entropy = entropy_of(std, act_dim)
     clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs
     train_ms = ms is not None and len(ms_dataset) > 0
     ms_states = ms_actions = ms_idx = ms_loss = None
@@ -565,7 +558,7 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minib
     return {
         "policy_loss": pg_loss.item(),
         "value_loss": v_loss.item(),
-        "entropy": entropy,
+        "entropy": entropy_of(std, act_dim),
         "approx_kl": kl.item(),
         "ms_loss": "" if ms_loss is None else ms_loss.item(),
         "ms_trained": train_ms,
@@ -593,8 +586,7 @@ class Learner:
     loss_fn: object = minibatch_loss  # or its compiled form (--compile)
 
     def state(self):
-        """Every weight, moment, statistic and generator: resume.pt's learner (the episodes in progress
-        aside: a resumed run starts new ones)."""
+        """resume.pt's learner: every weight, moment, statistic and generator (not episodes in progress)."""
         scaler = self.reward_scaler
         return {
             "agent": self.agent.state_dict(),  # with the observation normaliser
@@ -646,14 +638,11 @@ def make_learner(args, obs_dim, act_dim, low, high):
 
 
 def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
-    """One iteration of Alg. 1: a rollout of the mixture, then the update of agent and MS. Returns its
-    progress.csv row."""
+    """One iteration of Alg. 1: the mixture's rollout, then agent's and MS's update; its progress.csv row."""
     tick = time.time()
     agent, ms, ms_dataset = learner.agent, learner.ms, learner.ms_dataset
-    batch_size = args.num_steps * args.num_envs
-    lr = args.learning_rate
-    if args.anneal_lr:
-        lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+    remaining = 1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0  # linear, to 0
+    lr = args.learning_rate * remaining
     learner.optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
     # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
     std = std_schedule(run.global_step, *std_params(args))
@@ -678,7 +667,7 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
     run.seconds["update"] += time.time() - tick
     if ms_active:
-        run.actions_since_active += batch_size
+        run.actions_since_active += rollout.rewards.size  # the rollout's T * N actions
         run.ms_drawn += stats["ms_drawn"]
         run.clipped += stats["clipped_agent"] + stats["clipped_ms"]
         run.clipped_ms += stats["clipped_ms"]
@@ -723,7 +712,7 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
         returns.append(episode_return)
         lengths.append(episode_length)
         if frames:  # named by the episode's row in eval.csv
-            import imageio.v2 as imageio
+            import imageio.v2 as imageio  # only here: --capture-video's own dependency
 
             os.makedirs(video_dir, exist_ok=True)
             path = os.path.join(video_dir, f"episode-{k}.mp4")
@@ -806,10 +795,7 @@ def spaces_of(env_id):
     try:
         env = gym.make(env_id)
     except Exception as e:  # gymnasium raises several types for ids and missing extras
-        raise UsageError(
-            f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try an id like Hopper-v4"
-        ) from None
-    warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)  # gymnasium's v4 warning: once
+        raise UsageError(f"cannot make env {env_id!r} ({type(e).__name__}: {e}); try Hopper-v4") from None
     act, obs = env.action_space, env.observation_space
     env.close()
     if not isinstance(act, gym.spaces.Box) or not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
@@ -817,26 +803,23 @@ def spaces_of(env_id):
             f"{env_id} has action space {act} and observation space {obs}; "
             "PPO_MS needs Box actions and flat Box observations (e.g. Hopper-v4)"
         )
-    low = act.low.astype(np.float64)
-    high = act.high.astype(np.float64)
+    low, high = act.low.astype(np.float64), act.high.astype(np.float64)
     if np.all(low == -1.0) and np.all(high == 1.0):  # the policy's own [-1, 1]: no rescaling
-        return obs.shape[0], act.shape[0], None, None
+        low = high = None
     return obs.shape[0], act.shape[0], low, high
 
 
-# Each float flag must be finite; these flags must also lie in their interval (low, high, closed_low,
-# closed_high): a closed end is allowed, an open one is not
+# Each float flag must be finite; these flags must also lie in their interval, "[" and "]" closed ends
 POSITIVE_FLAGS = (
     "total_timesteps num_envs num_steps num_minibatches update_epochs ms_dataset_size torch_threads "
     "video_episodes save_every learning_rate clip_coef max_grad_norm target_kl"
 ).split()
 INTERVALS = {
-    "gamma": (0.0, 1.0, False, True),
-    "gae_lambda": (0.0, 1.0, True, True),
-    "ms_p": (0.0, 1.0, True, True),
-    "ms_threshold_factor": (0.0, 1.0, True, False),
-    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], (0.0, math.inf, True, False)),
-    **dict.fromkeys(POSITIVE_FLAGS, (0.0, math.inf, False, False)),
+    "gamma": "(0, 1]",
+    "ms_threshold_factor": "[0, 1)",
+    **dict.fromkeys(["gae_lambda", "ms_p"], "[0, 1]"),
+    **dict.fromkeys(["ent_coef", "vf_coef", "penalty_coef", "eval_episodes"], "[0, inf)"),
+    **dict.fromkeys(POSITIVE_FLAGS, "(0, inf)"),
 }
 
 
@@ -848,27 +831,25 @@ def check_args(args):
             raise UsageError(f"{flag} must be a finite number, got {value}")
         if f.name not in INTERVALS or value is None:
             continue
-        low, high, closed_low, closed_high = INTERVALS[f.name]
-        above_low = low <= value if closed_low else low < value
-        below_high = value <= high if closed_high else value < high
+        interval = INTERVALS[f.name]
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above_low = low <= value if interval[0] == "[" else low < value
+        below_high = value <= high if interval[-1] == "]" else value < high
         if not (above_low and below_high):
-            interval = f"{'[' if closed_low else '('}{low:g}, {high:g}{']' if closed_high else ')'}"
             raise UsageError(f"{flag} must lie in {interval}, got {value}")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
     if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
         raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
-    if (args.num_envs * args.num_steps) % args.num_minibatches:
-        batch_size = args.num_envs * args.num_steps
-        raise UsageError(
-            f"--num-minibatches ({args.num_minibatches}) must divide num_envs * num_steps ({batch_size})"
-        )
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise UsageError(f"--num-minibatches must divide num_envs * num_steps ({batch_size})")
     if args.eval_only and not (args.checkpoint and args.eval_episodes):
         raise UsageError("--eval-only needs --checkpoint PATH/agent.pt and a positive --eval-episodes")
     if args.resume and args.eval_only:
         raise UsageError("--resume continues a training run; --eval-only tests an agent: pass one of them")
     if args.checkpoint and not args.eval_only:
         raise UsageError("--checkpoint is read only with --eval-only (training always starts from scratch)")
-    if not args.eval_only and args.total_timesteps < args.num_envs * args.num_steps:
+    if not args.eval_only and args.total_timesteps < batch_size:
         raise UsageError("--total-timesteps must cover one rollout (num_envs * num_steps)")
 
 
@@ -915,8 +896,6 @@ def code_version():
 
 def machine():
     """The CPU, OS and library versions a record was made on: floats differ from one machine to another."""
-    from importlib.metadata import version
-
     cpuinfo = Path("/proc/cpuinfo").read_text() if os.path.isfile("/proc/cpuinfo") else ""  # Linux names it
     models = [line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")]
     found = {"cpu": models[0] if models else platform.processor(), "cores": os.cpu_count()}
@@ -932,19 +911,13 @@ def atomic_save(write, path):
 
 
 def save_json(obj, path):
-    text = json.dumps(obj, indent=2)
-    atomic_save(lambda tmp: Path(tmp).write_text(text), path)
+    atomic_save(lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2)), path)
 
 
 def save_agent(path, agent, ms, args):
-    ckpt = {
-        "agent": agent.state_dict(),
-        "args": asdict(args),
-        "obs_dim": agent.obs_dim,
-        "act_dim": agent.act_dim,
-        "low": None if agent.low is None else agent.low.tolist(),
-        "high": None if agent.high is None else agent.high.tolist(),
-    }
+    low, high = (None if bound is None else bound.tolist() for bound in (agent.low, agent.high))
+    ckpt = dict(agent=agent.state_dict(), args=asdict(args), obs_dim=agent.obs_dim, act_dim=agent.act_dim)
+    ckpt.update(low=low, high=high)
     if ms is not None:
         ckpt["ms"] = ms.state_dict()
     ckpt.update(code_version())
@@ -988,10 +961,9 @@ def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
     test = "clean" if args.eval_noise == "none" else "noisy"
     name = os.path.join(run_dir, "eval_clean" if test == "clean" else "eval")
     os.makedirs(run_dir, exist_ok=True)  # only now, with a record to write: a failed test leaves no folder
+    rows = [("episode", "return", "length"), *zip(range(len(r)), map(repr, returns), lengths)]
     with open(name + ".csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(("episode", "return", "length"))
-        writer.writerows(zip(range(len(r)), map(repr, returns), lengths))
+        csv.writer(f).writerows(rows)
     save_json(stats, name + ".json")
     wall_s = stats["wall_s"]
     print(f"{test} test of {env_id}: {len(r)} episodes, noise {args.eval_noise}, {wall_s} s, {name}.json")
@@ -1002,9 +974,7 @@ def run_evaluation(agent, args, env_id, run_dir, trained_by=None):
 
 def evaluate_checkpoint(args):
     """--eval-only: test a saved agent (a run folder: its agent.pt), on its env unless --env-id is given."""
-    path = args.checkpoint
-    if os.path.isdir(path):
-        path = os.path.join(path, "agent.pt")
+    path = os.path.join(args.checkpoint, "agent.pt") if os.path.isdir(args.checkpoint) else args.checkpoint
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint {path!r} does not exist")
     agent, ckpt = load_agent(path)
@@ -1019,8 +989,7 @@ def evaluate_checkpoint(args):
     summary = Path(os.path.dirname(path), "summary.json")
     if trained_by is None and summary.is_file():
         trained_by = json.loads(summary.read_text()).get("code_sha256")
-    # A new run folder by default: a test of a committed agent never replaces its record. The study tooling
-    # writes beside the agent by naming its folder (--output-dir and --run-name)
+    # A new folder by default, so a committed agent's record stays; the study tooling names the agent's
     trained_run = os.path.basename(os.path.dirname(os.path.abspath(path)))
     run_dir = os.path.join(args.output_dir, args.run_name or f"{trained_run}__test__{int(time.time())}")
     record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")
@@ -1032,10 +1001,9 @@ def evaluate_checkpoint(args):
 
 # ----------------------------------------------------------------------------- --compile
 def compile_loss(args, obs_dim, act_dim):
-    """--compile: minibatch_loss through torch.compile (forward and loss; AOTAutograd compiles the backward),
-    warmed up on throwaway nets and data: the run's weights and generators are not touched. The numpy actor
-    and the clip and Adam step stay eager (compiled, no faster). Returns (the compiled loss, its warm-up in
-    seconds), or a UsageError where compiling fails."""
+    """--compile: minibatch_loss through torch.compile (forward, loss; AOTAutograd compiles the backward),
+    warmed up on throwaway nets and data, not the run's; the numpy actor, clip and Adam stay eager (no faster
+    compiled). Returns (the loss, in eager_when_dynamo_gives_up; the warm-up's seconds), or a UsageError."""
     start = time.time()
     torch.set_num_threads(args.torch_threads)  # inductor writes its kernels for this many threads
     compiled = torch.compile(minibatch_loss, fullgraph=True)  # fullgraph: a graph break is an error
@@ -1044,25 +1012,21 @@ def compile_loss(args, obs_dim, act_dim):
     with torch.random.fork_rng(devices=[]):  # nn.Linear's constructor draws from the main generator
         agent = Agent(obs_dim, act_dim, args.norm_obs)
         ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=data)
-    b = {
-        k: torch.randn(batch_size, generator=data) for k in ("advantages", "behavior_lp", "values", "returns")
-    }
-    b["nobs"] = torch.randn(batch_size, obs_dim, generator=data)
-    b["actions"] = torch.randn(batch_size, act_dim, generator=data)
-    ms_states = torch.randn(1000, obs_dim, generator=data)
-    ms_actions = torch.randn(1000, act_dim, generator=data)
-    torch._dynamo.mark_dynamic(ms_states, 0)  # Dataset_MS grows: one graph for every size
-    torch._dynamo.mark_dynamic(ms_actions, 0)
+    shapes = dict(advantages=(), behavior_lp=(), values=(), returns=(), nobs=(obs_dim,), actions=(act_dim,))
+    b = {k: torch.randn(batch_size, *shape, generator=data) for k, shape in shapes.items()}
+    ms_states, ms_actions = (torch.randn(1000, dim, generator=data) for dim in (obs_dim, act_dim))
+    for dataset_tensor in (ms_states, ms_actions):  # Dataset_MS grows: one graph for every size
+        torch._dynamo.mark_dynamic(dataset_tensor, 0)
     idx = torch.arange(batch_size // args.num_minibatches)
-    ms_idx = idx.clone()  # not idx itself: dynamo would guard on the two being one
     try:  # without MS (PPO, or Dataset_MS still empty), then with it
         for warm_ms in (None, ms) if args.ms else (None,):
-            inputs = (agent, warm_ms, b, idx, ms_states, ms_actions, ms_idx, torch.tensor(0.5), args)
+            # idx.clone() as MS's indices, not idx itself: dynamo would guard on the two being one
+            inputs = (agent, warm_ms, b, idx, ms_states, ms_actions, idx.clone(), torch.tensor(0.5), args)
             compiled(*inputs)[0].backward()
     except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
         reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
         raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
-    return compiled, time.time() - start
+    return eager_when_dynamo_gives_up(compiled), time.time() - start
 
 
 def eager_when_dynamo_gives_up(compiled):
@@ -1075,10 +1039,8 @@ def eager_when_dynamo_gives_up(compiled):
             try:
                 return compiled(*inputs)
             except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
-                print(
-                    f"warning: --compile gave up ({type(e).__name__}); the update goes on eager",
-                    file=sys.stderr,
-                )
+                reason = type(e).__name__
+                print(f"warning: --compile gave up ({reason}); the update goes on eager", file=sys.stderr)
                 compiled = None
         return minibatch_loss(*inputs)
 
@@ -1086,27 +1048,14 @@ def eager_when_dynamo_gives_up(compiled):
 
 
 # ----------------------------------------------------------------------------- logs and --resume
-# progress.csv's columns after global_step and episodic_return, with their TensorBoard tags
-TAGS = {
-    "std": "charts/std",
-    "sps": "charts/SPS",
-    "learning_rate": "charts/learning_rate",
-    "policy_loss": "losses/policy_loss",
-    "value_loss": "losses/value_loss",
-    "entropy": "losses/entropy",
-    "approx_kl": "losses/approx_kl",
-    "agent_clip_fraction": "losses/agent_clip_fraction",
-    "penalty": "losses/penalty",
-    "penalty_mean_gap": "losses/penalty_mean_gap",
-    "ms_active": "ms/active",
-    "ms_threshold": "ms/threshold",
-    "ms_dataset_pairs": "ms/dataset_pairs",
-    "ms_loss": "ms/loss",
-    "ms_sample_fraction": "ms/sample_fraction",
-    "ms_clip_share": "ms/clip_share",
+# progress.csv's columns after global_step and episodic_return, by TensorBoard group (a tag: group/name)
+TAG_GROUPS = {
+    "charts": "std sps learning_rate",
+    "losses": "policy_loss value_loss entropy approx_kl agent_clip_fraction penalty penalty_mean_gap",
+    "ms": "ms_active ms_threshold ms_dataset_pairs ms_loss ms_sample_fraction ms_clip_share",
 }
-
-
+TAGS = {k: f"{group}/{k.removeprefix('ms_')}" for group, keys in TAG_GROUPS.items() for k in keys.split()}
+TAGS["sps"] = "charts/SPS"
 COLUMNS = ["global_step", "episodic_return", *TAGS]  # progress.csv's
 RESUME_FORMAT = "ppo_ms resume 1"  # resume.pt's "format": a file without it is not one of ours
 
@@ -1116,7 +1065,7 @@ def save_resume(run_dir, iteration, learner, run, args, progress_bytes):
     run_state = {k: v for k, v in vars(run).items() if k not in ("next_obs", "ep_return", "ep_length")}
     state = dict(format=RESUME_FORMAT, args=asdict(args), iteration=iteration, learner=learner.state())
     state.update(run=run_state, progress_bytes=progress_bytes)
-    atomic_save(partial(torch.save, state), os.path.join(run_dir, "resume.pt"))
+    atomic_save(lambda tmp: torch.save(state, tmp), os.path.join(run_dir, "resume.pt"))
 
 
 def read_resume(run_dir):
@@ -1153,11 +1102,9 @@ def open_run(args):
     env_name = "".join(c if c.isalnum() or c in "._-" else "_" for c in args.env_id)  # module:Env-v0 ids
     run_name = args.run_name or f"{env_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, run_name)
-    for kept in ("summary.json", "resume.pt"):
-        if not args.resume and not args.overwrite and os.path.exists(os.path.join(run_dir, kept)):
-            raise UsageError(
-                f"{run_dir} holds a run ({kept}): --resume it, --overwrite or another --run-name"
-            )
+    kept = [name for name in ("summary.json", "resume.pt") if os.path.exists(os.path.join(run_dir, name))]
+    if kept and not args.resume and not args.overwrite:
+        raise UsageError(f"{run_dir} holds a run ({kept[0]}): --resume it, --overwrite or another --run-name")
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
@@ -1197,15 +1144,13 @@ def train(args):
     batch_size = args.num_steps * args.num_envs
     num_iterations = args.total_timesteps // batch_size
     threshold, threshold_source = fixed_threshold(args) if args.ms else (None, "none, MS is off (--no-ms)")
+    learner = make_learner(args, obs_dim, act_dim, low, high)
     warmup_s = None
     if args.compile:  # before the run folder: a failed compile leaves nothing behind
         print("--compile: warming up torch.compile on throwaway data ...", flush=True)
-        compiled, warmup_s = compile_loss(args, obs_dim, act_dim)
+        learner.loss_fn, warmup_s = compile_loss(args, obs_dim, act_dim)
     run_name, run_dir = open_run(args)
     resumed_step = progress_bytes = None
-    learner = make_learner(args, obs_dim, act_dim, low, high)
-    if args.compile:
-        learner.loss_fn = eager_when_dynamo_gives_up(compiled)
     run = RunState(None, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
     last_iteration = 0
     if args.resume:  # everything as resume.pt saved it; the envs start new episodes
@@ -1219,7 +1164,6 @@ def train(args):
     # Each env's first episode from reset(seed + i); a resumed run starts new ones, seeded by its step too
     envs, run.next_obs = make_envs(args.env_id, args.num_envs, args.seed + run.global_step)
     writer, progress_file, progress_csv = open_logs(args, run_dir, resumed_step, progress_bytes)
-    agent, ms = learner.agent, learner.ms
     start_time = time.time() - run.wall_s
     stamps = {**code_version(), "machine": machine()}  # once: every summary.json names code and machine
     resume_step = resumed_step  # the step resume.pt holds (None: no resume.pt yet)
@@ -1251,7 +1195,7 @@ def train(args):
             avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
             if args.save_best and avg_return > run.best_avg_return:
                 run.best_avg_return = avg_return
-                save_agent(os.path.join(run_dir, "agent_best.pt"), agent, ms, args)
+                save_agent(os.path.join(run_dir, "agent_best.pt"), learner.agent, learner.ms, args)
             run.wall_s = time.time() - start_time
             if stop or iteration % args.save_every == 0:  # the snapshot a --resume continues from
                 save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
@@ -1270,10 +1214,9 @@ def train(args):
     bar.close()
     for env in envs:
         env.close()
-    save_agent(os.path.join(run_dir, "agent.pt"), agent, ms, args)  # after a second Ctrl-C: as it stopped
+    save_agent(os.path.join(run_dir, "agent.pt"), learner.agent, learner.ms, args)  # as it stopped, always
     if not interrupted:
-        if os.path.exists(os.path.join(run_dir, "resume.pt")):  # the run is complete: its records stay small
-            os.remove(os.path.join(run_dir, "resume.pt"))
+        Path(run_dir, "resume.pt").unlink(missing_ok=True)  # the run is complete: its records stay small
         resume_step = None
         summary = save_summary(interrupted=False)
     writer.close()
@@ -1282,15 +1225,13 @@ def train(args):
         then = f"--resume {run_dir} goes on" if resume_step is not None else "no resume.pt yet"
         print(f"interrupted: agent.pt, summary.json in {run_dir}; {then}", file=sys.stderr)
     elif args.eval_episodes:
-        summary["eval"] = run_evaluation(agent, args, args.env_id, run_dir, summary["code_sha256"])
+        summary["eval"] = run_evaluation(learner.agent, args, args.env_id, run_dir, summary["code_sha256"])
     print(describe_end(summary, run_dir, last_std, args))
     return summary
 
 
 def progress_bar(total_steps, done_steps, show):
     """tqdm over env steps; a resumed run's bar starts at its step, its rate and ETA this process's own."""
-    from tqdm import tqdm
-
     return tqdm(total=total_steps, initial=done_steps, disable=not show, unit="step", dynamic_ncols=True)
 
 
@@ -1298,11 +1239,9 @@ def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted, stamps):
     """summary.json: the run's settings, its training returns, what MS did (Table 4), its timings."""
     copied = "env_id exp_name seed total_timesteps std_preset ms_p behavior_logprob ms_threshold_mode"
     summary = {k: getattr(args, k) for k in copied.split()}
-    threshold = None if run.threshold is None else float(run.threshold)
     summary.update(ms_enabled=args.ms, run_name=run_name, global_step=run.global_step)
-    summary.update(
-        ms_active_from_step=run.ms_active_from, ms_threshold=threshold, ms_dataset_pairs=len(ms_dataset or ())
-    )
+    summary.update(ms_active_from_step=run.ms_active_from, ms_threshold=run.threshold)
+    summary.update(ms_dataset_pairs=len(ms_dataset or ()))
     # Table 4: MS's share of the actions once it is active, and of the clipped samples
     summary.update(ms_sample_fraction=run.ms_drawn / max(1, run.actions_since_active))
     summary.update(ms_clip_share=run.clipped_ms / max(1, run.clipped))
@@ -1310,9 +1249,7 @@ def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted, stamps):
     best = float(max(run.returns)) if run.returns else None
     summary.update(final_avg_return=last_10, best_return=best, episodes=len(run.returns))
     summary.update(sps=int(run.global_step / max(1e-9, sum(run.seconds.values()))))
-    summary.update(
-        time_rollout_s=round(run.seconds["rollout"], 3), time_update_s=round(run.seconds["update"], 3)
-    )
+    summary.update({f"time_{phase}_s": round(seconds, 3) for phase, seconds in run.seconds.items()})
     summary.update(wall_s=round(wall_s, 2), resumed_at_steps=run.resumed_at, compiled=args.compile)
     # interrupted: True until the run completes (a stop, or a run still going)
     return {**summary, "interrupted": interrupted, **stamps}
@@ -1322,9 +1259,8 @@ def describe_start(args, num_iterations, batch_size, source, resumed_step=None, 
     """The console's first lines: the budget as Alg. 1 spends it, the std schedule, threshold_MS's source."""
     init, rate, freq, floor = std_params(args)
     steps = num_iterations * batch_size
-    dropped = ""
-    if steps < args.total_timesteps:
-        dropped = f" ({args.total_timesteps - steps:,} dropped: whole rollouts)"
+    unspent = args.total_timesteps - steps  # Alg. 1 spends the budget in whole rollouts
+    dropped = f" ({unspent:,} dropped: whole rollouts)" if unspent else ""
     method = "PPO_MS" if args.ms else "PPO"
     return (
         f"{args.env_id}, {method}, seed {args.seed}: {num_iterations} iterations x {batch_size} steps "
@@ -1338,18 +1274,15 @@ def describe_start(args, num_iterations, batch_size, source, resumed_step=None, 
 
 def describe_end(s, run_dir, std, args):
     """The console's last lines: where the files are, the two scores and what each measures, what MS did."""
-
-    def one_decimal(x):
-        return "none" if x is None else f"{x:.1f}"
-
-    best, threshold = s["best_return"], s["ms_threshold"]
+    best, threshold, last_10 = (
+        "none" if x is None else f"{x:.1f}"
+        for x in (s["best_return"], s["ms_threshold"], s["final_avg_return"])
+    )
     if not args.ms:
         ms = "off (--no-ms, plain PPO)"
-    elif s["ms_active_from_step"] is None:
-        # never active: no episode reached the threshold, or the first one did in the last iteration
-        below = best is None or threshold is None or best < threshold
-        ms = f"never active: best episode {one_decimal(best)} {'<' if below else '>='} threshold "
-        ms += one_decimal(threshold)
+    elif s["ms_active_from_step"] is None:  # no episode reached the threshold, or only in the last iteration
+        below = None in (s["best_return"], s["ms_threshold"]) or s["best_return"] < s["ms_threshold"]
+        ms = f"never active: best episode {best} {'<' if below else '>='} threshold {threshold}"
     else:
         ms = f"active from step {s['ms_active_from_step']:,} of {s['global_step']:,}, "
         ms += f"drew {s['ms_sample_fraction']:.1%} of the actions since"
@@ -1357,20 +1290,16 @@ def describe_end(s, run_dir, std, args):
     lines = [
         f"run folder: {run_dir}" + (" (interrupted)" if s["interrupted"] else ""),
         f"training return, the behaviour policy (sampled with std {std:g}{share}):",
-        f"  last 10 episodes {one_decimal(s['final_avg_return'])}, best episode {one_decimal(best)} "
-        f"(of {s['episodes']})",
+        f"  last 10 episodes {last_10}, best episode {best} (of {s['episodes']})",
         f"MS: {ms}",
     ]
     test = s.get("eval")
+    scores = "no test"
     if test:
         kind = "clean" if test["noise"] == "none" else "noisy"
-        lines.append(
-            f"{kind} test, the agent alone (mean action): mean {test['mean']:.1f} of {test['episodes']} "
-            f"episodes ({test['noise']})"
-        )
-    else:
-        lines.append("no test")
-    return "\n".join(lines)
+        scores = f"{kind} test, the agent alone (mean action): mean {test['mean']:.1f} of "
+        scores += f"{test['episodes']} episodes ({test['noise']})"
+    return "\n".join([*lines, scores])
 
 
 def parse_args(argv):
@@ -1385,22 +1314,15 @@ def parse_args(argv):
         if e.code in (0, None):
             raise
         # tyro's box: a title line, then the message up to a rule of ─ (or the box's end)
-        message = []
-        for line in box.getvalue().splitlines()[1:]:
-            text = line.strip("│╭╮╰╯ ")
-            if not text or set(text) <= set("─"):
-                break
-            message.append(text)
+        texts = (line.strip("│╭╮╰╯ ") for line in box.getvalue().splitlines()[1:])
+        message = takewhile(lambda text: text and not set(text) <= set("─"), texts)
         raise UsageError(" ".join(message) + " (see --help)") from None
 
 
 def main(argv=None):
     # MuJoCo's warnings as Python warnings, instead of a MUJOCO_LOG.TXT in the working folder
-    mujoco.set_mju_user_warning(
-        lambda message: warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=1)
-    )
-    # Two expected, harmless warnings are silenced, so that bad input prints one line and nothing else:
-    # gymnasium's for the paper's v4 ids, and MuJoCo's for an attribute some envs' models still use
+    mujoco.set_mju_user_warning(lambda m: warnings.warn(f"MuJoCo: {m.strip()}", RuntimeWarning, stacklevel=1))
+    # Silenced, so that bad input prints one line: gymnasium's warning on v4 ids, MuJoCo's on settotalmass
     warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)
     warnings.filterwarnings("ignore", "MuJoCo: compiler attribute 'settotalmass'", RuntimeWarning)
     try:

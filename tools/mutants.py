@@ -165,8 +165,8 @@ MUTANTS = {
         ),
         (
             "no learning-rate annealing",
-            "lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)",
-            "lr = args.learning_rate",
+            "remaining = 1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0",
+            "remaining = 1.0",
         ),
         (
             "the annealed rate never reaches the optimizer",
@@ -213,13 +213,13 @@ MUTANTS = {
         ),
         (
             "check_args reads ] as open",
-            "below_high = value <= high if closed_high else value < high",
-            "below_high = value < high if closed_high else value < high",
+            'below_high = value <= high if interval[-1] == "]" else value < high',
+            'below_high = value < high if interval[-1] == "]" else value < high',
         ),
         (
             "check_args reads [ as open",
-            "above_low = low <= value if closed_low else low < value",
-            "above_low = low < value if closed_low else low < value",
+            'above_low = low <= value if interval[0] == "[" else low < value',
+            'above_low = low < value if interval[0] == "[" else low < value',
         ),
         # round trips
         (
@@ -234,10 +234,8 @@ MUTANTS = {
         ),
         (
             "save_agent drops the action bounds",
-            # one entry a line since `ruff format`: the two lines together, found once
-            '"low": None if agent.low is None else agent.low.tolist(),\n'
-            '        "high": None if agent.high is None else agent.high.tolist(),\n',
-            '"low": None,\n        "high": None,\n',
+            "ckpt.update(low=low, high=high)",
+            "ckpt.update(low=None, high=None)",
         ),
         (
             "--save-best saves every iteration",
@@ -263,7 +261,7 @@ MUTANTS = {
             "os.truncate(path, progress_bytes)",
             "pass",
         ),
-        ("a finished run keeps its resume.pt", 'os.remove(os.path.join(run_dir, "resume.pt"))', "pass"),
+        ("a finished run keeps its resume.pt", 'Path(run_dir, "resume.pt").unlink(missing_ok=True)', "pass"),
         ("SIGTERM and Ctrl-C ignored: the run goes on to its end", "stop.append(signum)", "pass"),
         (
             "--eval-only writes beside the checkpoint by default again",
@@ -279,7 +277,7 @@ MUTANTS = {
         ),
         (
             "a new run trains into a folder that holds a run",
-            "if not args.resume and not args.overwrite and os.path.exists(os.path.join(run_dir, kept)):",
+            "if kept and not args.resume and not args.overwrite:",
             "if False:",
         ),
         ("--resume lets other flags through (and drops them)", "if others:", "if False:"),
@@ -330,8 +328,8 @@ MUTANTS = {
         ),
         (
             "a finished run's folder is trained over (only resume.pt refused)",
-            'for kept in ("summary.json", "resume.pt"):',
-            'for kept in ("resume.pt",):',
+            'kept = [name for name in ("summary.json", "resume.pt") if',
+            'kept = [name for name in ("resume.pt",) if',
         ),
         (
             "the first Ctrl-C stops at once",
