@@ -300,7 +300,7 @@ def step_envs(envs, env_actions):
             final_obs[i] = obs
             obs = env.reset()[0]
         steps.append((obs, reward, term, trunc))
-    obs, rewards, terminations, truncations = (np.array(column) for column in zip(*steps))
+    obs, rewards, terminations, truncations = map(np.array, zip(*steps))  # each env's, as arrays
     return obs, rewards, terminations, truncations, final_obs
 
 
