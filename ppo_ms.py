@@ -1214,7 +1214,7 @@ def train(args):
     bar.close()
     for env in envs:
         env.close()
-    save_agent(os.path.join(run_dir, "agent.pt"), learner.agent, learner.ms, args)  # as it stopped, always
+    save_agent(os.path.join(run_dir, "agent.pt"), learner.agent, learner.ms, args)  # also at a second Ctrl-C
     if not interrupted:
         Path(run_dir, "resume.pt").unlink(missing_ok=True)  # the run is complete: its records stay small
         resume_step = None
