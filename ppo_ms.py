@@ -1117,14 +1117,13 @@ def open_logs(args, run_dir, resumed_step, progress_bytes):
     from torch.utils.tensorboard import SummaryWriter
 
     path = os.path.join(run_dir, "progress.csv")
+    writer = SummaryWriter(run_dir, purge_step=None if resumed_step is None else resumed_step + 1)
     if resumed_step is None:
-        writer = SummaryWriter(run_dir)
         hyperparameters = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + hyperparameters)
         progress_file = open(path, "w", newline="")
         csv.writer(progress_file).writerow(COLUMNS)
     else:
-        writer = SummaryWriter(run_dir, purge_step=resumed_step + 1)
         os.truncate(path, progress_bytes)
         progress_file = open(path, "a", newline="")
     return writer, progress_file, csv.DictWriter(progress_file, fieldnames=COLUMNS)
@@ -1179,10 +1178,11 @@ def train(args):
     bar = progress_bar(num_iterations * batch_size, run.global_step, args.progress)
     last_std = std_schedule(run.global_step, *std_params(args))
     interrupted = False
-    stop = []  # Ctrl-C or SIGTERM: stop once this iteration is done and saved; a second Ctrl-C stops now
+    stop = []  # Ctrl-C or SIGTERM: stop once this iteration is done and saved; a second Ctrl-C stops now,
+    writing_records = []  # but not while an iteration's records are written: there it counts as a first
 
     def request_stop(signum, frame):
-        if stop and signum == signal.SIGINT:
+        if stop and signum == signal.SIGINT and not writing_records:
             raise KeyboardInterrupt
         stop.append(signum)
 
@@ -1191,18 +1191,20 @@ def train(args):
         for iteration in range(last_iteration + 1, num_iterations + 1):
             row = run_iteration(iteration, num_iterations, envs, learner, run, args, writer)
             last_std = row["std"]
+            writing_records.append(True)
             log_iteration(writer, progress_file, progress_csv, row)
             avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
             if args.save_best and avg_return > run.best_avg_return:
                 run.best_avg_return = avg_return
                 save_agent(os.path.join(run_dir, "agent_best.pt"), learner.agent, learner.ms, args)
             run.wall_s = time.time() - start_time
-            if stop or iteration % args.save_every == 0:  # the snapshot a --resume continues from
+            interrupted = bool(stop)  # one look: a signal after it stops the next iteration, once saved
+            if interrupted or iteration % args.save_every == 0:  # the snapshot a --resume continues from
                 save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
                 resume_step = run.global_step
             summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt
-            if stop:
-                interrupted = True
+            writing_records.clear()
+            if interrupted:
                 break
             bar.update(batch_size)
             bar.set_postfix(SPS=row["sps"], ret=f"{avg_return:.1f}", std=last_std, MS=row["ms_active"])
@@ -1261,10 +1263,9 @@ def describe_start(args, num_iterations, batch_size, source, resumed_step=None, 
     steps = num_iterations * batch_size
     unspent = args.total_timesteps - steps  # Alg. 1 spends the budget in whole rollouts
     dropped = f" ({unspent:,} dropped: whole rollouts)" if unspent else ""
-    method = "PPO_MS" if args.ms else "PPO"
     return (
-        f"{args.env_id}, {method}, seed {args.seed}: {num_iterations} iterations x {batch_size} steps "
-        f"= {steps:,} env steps{dropped}\n"
+        f"{args.env_id}, {'PPO_MS' if args.ms else 'PPO'}, seed {args.seed}: "
+        f"{num_iterations} iterations x {batch_size} steps = {steps:,} env steps{dropped}\n"
         f"std (Table 1, {args.std_preset}): {init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\n"
         f"MS threshold: {source}"
         + ("" if warmup_s is None else f"\nupdate: compiled by torch.compile, warm-up {warmup_s:.1f} s")
@@ -1293,9 +1294,8 @@ def describe_end(s, run_dir, std, args):
         f"  last 10 episodes {last_10}, best episode {best} (of {s['episodes']})",
         f"MS: {ms}",
     ]
-    test = s.get("eval")
     scores = "no test"
-    if test:
+    if test := s.get("eval"):
         kind = "clean" if test["noise"] == "none" else "noisy"
         scores = f"{kind} test, the agent alone (mean action): mean {test['mean']:.1f} of "
         scores += f"{test['episodes']} episodes ({test['noise']})"

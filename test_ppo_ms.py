@@ -1748,12 +1748,26 @@ def assert_folder_agrees(run_dir):
     return summary
 
 
-@pytest.mark.parametrize("stop", ["SIGTERM", "SIGINT", "second SIGINT", "second SIGINT before resume.pt"])
+STOPS = ["SIGTERM", "SIGINT", "second SIGINT", "second SIGINT before resume.pt", "SIGINT after the look"]
+STOPS.append("SIGINT, then another in the records")
+
+
+@pytest.mark.parametrize("stop", STOPS)
 def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monkeypatch, stop):
     """After iteration 3 of 8 (resume.pt every 2), a stop: SIGTERM or Ctrl-C at the end of the iteration,
-    or a second Ctrl-C in the middle of the next one (or of the first, before any resume.pt)."""
+    or a second Ctrl-C in the middle of the next one (or of the first, before any resume.pt). A Ctrl-C
+    after iteration 3's look at the stop request (while its summary.json is written) stops after iteration
+    4, saved: no stop leaves iterations in progress.csv that resume.pt lacks. A second Ctrl-C while the
+    records of the stopping iteration are written waits for them: summary.json is never left behind."""
     signum = signal.SIGTERM if stop == "SIGTERM" else signal.SIGINT
     real_update, updates = ppo_ms.update, []
+    real_summary, late_signals = ppo_ms.make_summary, []
+
+    def summary_then_signal(args, run, *rest):
+        if stop in STOPS[-2:] and run.global_step == 384 and not late_signals:
+            late_signals.append(1)
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_summary(args, run, *rest)
 
     def update_then_signal(*a, **kw):
         updates.append(1)
@@ -1761,16 +1775,18 @@ def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monke
             os.kill(os.getpid(), signal.SIGINT)  # the first asks for a stop at the iteration's end,
             os.kill(os.getpid(), signal.SIGINT)  # the second stops it here, in the middle of the update
         stats = real_update(*a, **kw)
-        if not stop.startswith("second") and len(updates) == 3:
+        if stop in ("SIGTERM", "SIGINT", STOPS[-1]) and len(updates) == 3:
             os.kill(os.getpid(), signum)
         return stats
 
     monkeypatch.setattr(ppo_ms, "update", update_then_signal)
+    monkeypatch.setattr(ppo_ms, "make_summary", summary_then_signal)
     summary = ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, total_timesteps=128 * 8, save_every=2))
     run_dir = tmp_path / "run"
     assert summary["interrupted"] and assert_folder_agrees(run_dir)["interrupted"]
     expected = {"SIGTERM": (384, 384), "SIGINT": (384, 384), "second SIGINT": (384, 256)}
-    expected["second SIGINT before resume.pt"] = (0, None)
+    expected.update({"second SIGINT before resume.pt": (0, None), "SIGINT after the look": (512, 512)})
+    expected["SIGINT, then another in the records"] = (384, 384)
     assert (summary["global_step"], summary["resume_step"]) == expected[stop]
 
 
@@ -1904,13 +1920,18 @@ def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):
         stderr=subprocess.DEVNULL,
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
-    progress = tmp_path / "killed" / "progress.csv"
+    run_dir = tmp_path / "killed"
+
+    def past_the_rows_records():  # progress.csv's row, then resume.pt and summary.json: all written
+        try:
+            rows, summary = load_progress(run_dir), json.loads((run_dir / "summary.json").read_text())
+            return len(rows) >= kill_at and int(rows[-1]["global_step"]) == summary["global_step"]
+        except (OSError, ValueError, TypeError):  # not there yet, or a row half flushed
+            return False
+
     try:
         deadline = time.time() + 600
-        while proc.poll() is None and time.time() < deadline:
-            if progress.exists() and len(progress.read_text().splitlines()) - 1 >= kill_at:
-                time.sleep(0.02)  # past the row's own writes (summary.json, resume.pt follow it within 1 ms)
-                break
+        while proc.poll() is None and time.time() < deadline and not past_the_rows_records():
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it was killed"
         proc.kill()

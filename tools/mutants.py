@@ -333,8 +333,24 @@ MUTANTS = {
         ),
         (
             "the first Ctrl-C stops at once",
-            "if stop and signum == signal.SIGINT:",
-            "if signum == signal.SIGINT:",
+            "if stop and signum == signal.SIGINT and not writing_records:",
+            "if signum == signal.SIGINT and not writing_records:",
+        ),
+        (
+            "a second Ctrl-C inside an iteration's records stops at once (summary.json lags progress.csv)",
+            "            writing_records.append(True)",
+            "            pass",
+        ),
+        (
+            "the records never end (every second Ctrl-C waits for the end of an iteration)",
+            "            writing_records.clear()",
+            "            pass",
+        ),
+        (
+            "a stop asked after the look at it ends the run unsaved (the stop flag read twice)",
+            "                break\n            bar.update(batch_size)",
+            "                pass\n            if stop:\n"
+            "                break\n            bar.update(batch_size)",
         ),
         ("a second Ctrl-C waits for the iteration's end", "raise KeyboardInterrupt", "stop.append(signum)"),
         (
@@ -344,7 +360,7 @@ MUTANTS = {
         ),
         (
             "a stop saves no resume.pt",
-            "if stop or iteration % args.save_every == 0:",
+            "if interrupted or iteration % args.save_every == 0:",
             "if iteration % args.save_every == 0:",
         ),
         ("the caller's handlers are not given back", "signal.signal(signum, handler)", "pass"),
