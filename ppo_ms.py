@@ -1179,7 +1179,7 @@ def train(args):
     last_std = std_schedule(run.global_step, *std_params(args))
     interrupted = False
     stop = []  # Ctrl-C or SIGTERM: stop once this iteration is done and saved; a second Ctrl-C stops now,
-    writing_records = []  # but not while an iteration's records are written: there it counts as a first
+    writing_records = False  # but not while an iteration's records are written: there it counts as a first
 
     def request_stop(signum, frame):
         if stop and signum == signal.SIGINT and not writing_records:
@@ -1191,19 +1191,19 @@ def train(args):
         for iteration in range(last_iteration + 1, num_iterations + 1):
             row = run_iteration(iteration, num_iterations, envs, learner, run, args, writer)
             last_std = row["std"]
-            writing_records.append(True)
+            writing_records = True
             log_iteration(writer, progress_file, progress_csv, row)
             avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
             if args.save_best and avg_return > run.best_avg_return:
                 run.best_avg_return = avg_return
                 save_agent(os.path.join(run_dir, "agent_best.pt"), learner.agent, learner.ms, args)
             run.wall_s = time.time() - start_time
-            interrupted = bool(stop)  # one look: a signal after it stops the next iteration, once saved
+            interrupted = bool(stop)  # one look: a signal after it stops the run after the next iteration
             if interrupted or iteration % args.save_every == 0:  # the snapshot a --resume continues from
                 save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
                 resume_step = run.global_step
             summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt
-            writing_records.clear()
+            writing_records = False
             if interrupted:
                 break
             bar.update(batch_size)

@@ -1748,8 +1748,8 @@ def assert_folder_agrees(run_dir):
     return summary
 
 
-STOPS = ["SIGTERM", "SIGINT", "second SIGINT", "second SIGINT before resume.pt", "SIGINT after the look"]
-STOPS.append("SIGINT, then another in the records")
+LATE_SIGINTS = ("SIGINT after the look", "SIGINT, then another in the records")  # in iteration 3's summary
+STOPS = ["SIGTERM", "SIGINT", "second SIGINT", "second SIGINT before resume.pt", *LATE_SIGINTS]
 
 
 @pytest.mark.parametrize("stop", STOPS)
@@ -1764,7 +1764,7 @@ def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monke
     real_summary, late_signals = ppo_ms.make_summary, []
 
     def summary_then_signal(args, run, *rest):
-        if stop in STOPS[-2:] and run.global_step == 384 and not late_signals:
+        if stop in LATE_SIGINTS and run.global_step == 384 and not late_signals:
             late_signals.append(1)
             os.kill(os.getpid(), signal.SIGINT)
         return real_summary(args, run, *rest)
@@ -1775,7 +1775,7 @@ def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monke
             os.kill(os.getpid(), signal.SIGINT)  # the first asks for a stop at the iteration's end,
             os.kill(os.getpid(), signal.SIGINT)  # the second stops it here, in the middle of the update
         stats = real_update(*a, **kw)
-        if stop in ("SIGTERM", "SIGINT", STOPS[-1]) and len(updates) == 3:
+        if stop in ("SIGTERM", "SIGINT", "SIGINT, then another in the records") and len(updates) == 3:
             os.kill(os.getpid(), signum)
         return stats
 
@@ -1784,9 +1784,14 @@ def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monke
     summary = ppo_ms.train(tiny_args(tmp_path, ms_threshold=-1e9, total_timesteps=128 * 8, save_every=2))
     run_dir = tmp_path / "run"
     assert summary["interrupted"] and assert_folder_agrees(run_dir)["interrupted"]
-    expected = {"SIGTERM": (384, 384), "SIGINT": (384, 384), "second SIGINT": (384, 256)}
-    expected.update({"second SIGINT before resume.pt": (0, None), "SIGINT after the look": (512, 512)})
-    expected["SIGINT, then another in the records"] = (384, 384)
+    expected = {
+        "SIGTERM": (384, 384),
+        "SIGINT": (384, 384),
+        "second SIGINT": (384, 256),
+        "second SIGINT before resume.pt": (0, None),
+        "SIGINT after the look": (512, 512),  # it stops after the next iteration
+        "SIGINT, then another in the records": (384, 384),
+    }
     assert (summary["global_step"], summary["resume_step"]) == expected[stop]
 
 
@@ -1938,20 +1943,20 @@ def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):
         proc.wait()
     finally:
         proc.kill()
-    rows_at_kill = len(load_progress(tmp_path / "killed"))
-    assert_folder_agrees(tmp_path / "killed")["interrupted"]  # no handler ran: the last iteration's summary
-    r = run_cli("--resume", str(tmp_path / "killed"), "--no-progress")
+    rows_at_kill = len(load_progress(run_dir))
+    assert_folder_agrees(run_dir)["interrupted"]  # no handler ran: the last iteration's summary
+    r = run_cli("--resume", str(run_dir), "--no-progress")
     assert r.returncode == 0, r.stderr
-    rows = load_progress(tmp_path / "killed")
+    rows = load_progress(run_dir)
     assert [int(row["global_step"]) for row in rows] == [batch * k for k in range(1, iterations + 1)]
-    summary = json.loads((tmp_path / "killed" / "summary.json").read_text())
+    summary = json.loads((run_dir / "summary.json").read_text())
     (resumed_from,) = summary["resumed_at_steps"]
     lost = rows_at_kill - resumed_from // batch  # iterations trained again after the kill
     assert 0 <= lost <= save_every, (kill_at, rows_at_kill, resumed_from)
     assert summary["global_step"] == iterations * batch and not summary["interrupted"]
     assert all(row["ms_active"] == "1" for row in rows[resumed_from // batch :])
-    assert not (tmp_path / "killed" / "resume.pt").exists()
-    assert json.loads((tmp_path / "killed" / "eval.json").read_text())["episodes"] == 1
+    assert not (run_dir / "resume.pt").exists()
+    assert json.loads((run_dir / "eval.json").read_text())["episodes"] == 1
 
 
 def documented_eval_only_commands():

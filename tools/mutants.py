@@ -338,13 +338,13 @@ MUTANTS = {
         ),
         (
             "a second Ctrl-C inside an iteration's records stops at once (summary.json lags progress.csv)",
-            "            writing_records.append(True)",
-            "            pass",
+            "            writing_records = True",
+            "            writing_records = False",
         ),
         (
             "the records never end (every second Ctrl-C waits for the end of an iteration)",
-            "            writing_records.clear()",
-            "            pass",
+            "            writing_records = False",
+            "            writing_records = True",
         ),
         (
             "a stop asked after the look at it ends the run unsaved (the stop flag read twice)",
