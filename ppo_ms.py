@@ -13,6 +13,7 @@ noisy states (Sec. 7). Comments cite the README's "Implementation details" as "d
 """
 
 import contextlib
+import copy
 import csv
 import hashlib
 import io
@@ -357,6 +358,7 @@ class RunState:
     seconds: dict = field(default_factory=lambda: {"rollout": 0.0, "update": 0.0})
     wall_s: float = 0.0  # the run's time so far, over every process that trained it
     resumed_at: list = field(default_factory=list)  # the steps it was resumed from
+    compiled_by_process: list = field(default_factory=list)  # --compile or not, of each process
 
 
 @dataclass
@@ -480,7 +482,7 @@ def prepare_batch(agent, ms, rollout, std, args):
 def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
     """Eq. 3.4 with the ratio of Eq. 4.3-4.4 on minibatch `idx` of the batch, plus Eq. 4.1's MS loss on
     pairs `ms_idx` of Dataset_MS (ms None: no MS update). Returns (loss, pg_loss, v_loss, ms_loss, log_ratio).
-    --compile compiles this function; std is then a tensor, so that its decay does not recompile."""
+    std: a number (a tensor under --compile, so that its decay does not recompile)."""
     nobs = b["nobs"][idx]
     new_mean = agent.actor_mean(nobs)
     new_value = agent.critic(nobs).view(-1)
@@ -504,21 +506,32 @@ def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
     return loss, pg_loss, v_loss, ms_loss, log_ratio
 
 
-def clip_grad_norms_(param_lists, max_norm):
-    """nn.utils.clip_grad_norm_ on each list of parameters (the agent's, MS's: a norm each, as the method
-    has it), its arithmetic in one pass: the same bits with a third of the calls."""
-    grads = [[p.grad for p in params] for params in param_lists]
-    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
+def clip_grad_norms_(grad_lists, max_norm):
+    """nn.utils.clip_grad_norm_ on each list of gradients (the agent's, MS's: a norm each, as the method has
+    it), its arithmetic in one pass: the same bits with a third of the calls."""
+    norms = torch._foreach_norm([grad for grads in grad_lists for grad in grads], 2.0)
     start = 0
-    for net_grads in grads:
-        total_norm = torch.linalg.vector_norm(torch.stack(norms[start : start + len(net_grads)]), 2.0)
-        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
-        start += len(net_grads)
+    for grads in grad_lists:
+        total_norm = torch.linalg.vector_norm(torch.stack(norms[start : start + len(grads)]), 2.0)
+        torch._foreach_mul_(grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
+        start += len(grads)
 
 
-def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minibatch_loss):
+def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
+    """One gradient step on minibatch `idx` (and MS's pairs ms_batch): minibatch_loss, its gradient, a norm
+    clip per net (param_lists: the agent's, MS's), Adam. Returns (pg_loss, v_loss, ms_loss, log_ratio)."""
+    loss, *parts = minibatch_loss(agent, ms, b, idx, *ms_batch, std, args)
+    for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
+        param.grad = None
+    loss.backward()
+    clip_grad_norms_([[p.grad for p in params] for params in param_lists], args.max_grad_norm)
+    optimizer.step()
+    return parts
+
+
+def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, step_fn=minibatch_step):
     """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics.
-    loss_fn: minibatch_loss, or its compiled form (--compile)."""
+    step_fn: minibatch_step, or its compiled form (--compile)."""
     batch_size, act_dim = b["actions"].shape
     minibatch_size = batch_size // args.num_minibatches
     clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs
@@ -529,7 +542,6 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minib
         ms_states, ms_actions = ms_dataset.tensors()
         ms_states = agent.obs_norm(ms_states)
         param_lists.append(list(ms.parameters()))
-    loss_std = torch.tensor(std) if args.compile else std  # compiled: a tensor, so no recompile at a decay
     for epoch in range(args.update_epochs):  # noqa: B007 (read after the loop: the epochs run)
         perm = torch.randperm(batch_size)
         epoch_log_ratio = torch.empty(batch_size)
@@ -537,14 +549,10 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, loss_fn=minib
             idx = perm[start : start + minibatch_size]
             if train_ms:  # MS's minibatch from its own generator (detail 6)
                 ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
-            loss, pg_loss, v_loss, ms_loss, log_ratio = loss_fn(
-                agent, ms if train_ms else None, b, idx, ms_states, ms_actions, ms_idx, loss_std, args
+            ms_batch = (ms_states, ms_actions, ms_idx)
+            pg_loss, v_loss, ms_loss, log_ratio = step_fn(
+                agent, ms if train_ms else None, optimizer, param_lists, b, idx, ms_batch, std, args
             )
-            for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
-                param.grad = None
-            loss.backward()
-            clip_grad_norms_(param_lists, args.max_grad_norm)
-            optimizer.step()
             epoch_log_ratio[idx] = log_ratio.detach()
         kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)
         clipped += epoch_clipped
@@ -583,7 +591,7 @@ class Learner:
     ms_dataset: MSDataset | None
     reward_scaler: RewardScaler | None
     ms_rng: torch.Generator
-    loss_fn: object = minibatch_loss  # or its compiled form (--compile)
+    step_fn: object = minibatch_step  # or its compiled form (--compile)
 
     def state(self):
         """resume.pt's learner: every weight, moment, statistic and generator (not episodes in progress)."""
@@ -661,7 +669,7 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
     batch = prepare_batch(agent, acting_ms, rollout, std, args)
     stats = update(
-        agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng, learner.loss_fn
+        agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng, learner.step_fn
     )
     run.ms_trained = run.ms_trained or stats["ms_trained"]
     agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
@@ -732,7 +740,7 @@ class Args:
     exp_name: str = "ppo_ms"  # the name of this experiment, part of the default run name
     seed: int = 1  # seed of torch, numpy and the envs; MS uses its own generator seeded from it
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
-    compile: bool = False  # torch.compile the update's loss (faster once warm; needs a C++ compiler)
+    compile: bool = False  # torch.compile each update step (faster once warm; needs a C++ compiler)
     output_dir: str = "runs"  # folder holding the run folders
     run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
     progress: bool = True  # show a progress bar
@@ -1000,51 +1008,88 @@ def evaluate_checkpoint(args):
 
 
 # ----------------------------------------------------------------------------- --compile
-def compile_loss(args, obs_dim, act_dim):
-    """--compile: minibatch_loss through torch.compile (forward, loss; AOTAutograd compiles the backward),
-    warmed up on throwaway nets and data, not the run's; the numpy actor, clip and Adam stay eager (no faster
-    compiled). Returns (the loss, in eager_when_dynamo_gives_up; the warm-up's seconds), or a UsageError."""
-    start = time.time()
-    torch.set_num_threads(args.torch_threads)  # inductor writes its kernels for this many threads
-    compiled = torch.compile(minibatch_loss, fullgraph=True)  # fullgraph: a graph break is an error
-    batch_size = args.num_envs * args.num_steps
-    data = torch.Generator().manual_seed(0)
-    with torch.random.fork_rng(devices=[]):  # nn.Linear's constructor draws from the main generator
-        agent = Agent(obs_dim, act_dim, args.norm_obs)
-        ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=data)
-    shapes = dict(advantages=(), behavior_lp=(), values=(), returns=(), nobs=(obs_dim,), actions=(act_dim,))
-    b = {k: torch.randn(batch_size, *shape, generator=data) for k, shape in shapes.items()}
-    ms_states, ms_actions = (torch.randn(1000, dim, generator=data) for dim in (obs_dim, act_dim))
-    for dataset_tensor in (ms_states, ms_actions):  # Dataset_MS grows: one graph for every size
-        torch._dynamo.mark_dynamic(dataset_tensor, 0)
-    idx = torch.arange(batch_size // args.num_minibatches)
-    try:  # without MS (PPO, or Dataset_MS still empty), then with it
-        for warm_ms in (None, ms) if args.ms else (None,):
-            # idx.clone() as MS's indices, not idx itself: dynamo would guard on the two being one
-            inputs = (agent, warm_ms, b, idx, ms_states, ms_actions, idx.clone(), torch.tensor(0.5), args)
-            compiled(*inputs)[0].backward()
-    except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
-        reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
-        raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
-    return eager_when_dynamo_gives_up(compiled), time.time() - start
+# update()'s minibatch step as one torch.compile call. Eager, a step is a dozen calls (the loss, the autograd
+# engine, the clips, Adam), each with its own dispatch; compiled, one graph: the gradient by torch.func.grad,
+# the clips and Adam written out, in place on the run's own parameters and the optimizer's own moments.
+class StepNets(nn.ModuleDict):  # {"agent", "ms"} as one module, its forward minibatch_loss: functional_call's
+    def forward(self, *inputs):  # torch.func.grad's aux holds tensors only: no ms_loss without MS
+        loss, *parts = minibatch_loss(self["agent"], self["ms"], *inputs)
+        return loss, [part for part in parts if part is not None]
 
 
-def eager_when_dynamo_gives_up(compiled):
-    """The compiled loss until dynamo gives up on it (past its recompile limit, an error under fullgraph):
-    then one line says so, and the run goes on with the eager minibatch_loss instead of stopping."""
+def functional_step(nets, params, states, b, idx, ms_batch, std, hyper, args):
+    """minibatch_step's arithmetic on {name: parameter} and {name: its Adam state}, written in place."""
+    grads, (pg_loss, v_loss, *ms_loss, log_ratio) = torch.func.grad(
+        lambda named: torch.func.functional_call(nets, named, (b, idx, *ms_batch, std, args)), has_aux=True
+    )(params)
+    by_net = [[g for k, g in grads.items() if k.split(".")[0] == net] for net in ("agent", "ms")]
+    clip_grad_norms_([grads for grads in by_net if grads], args.max_grad_norm)  # as minibatch_step's
+    lr, beta1, beta2, eps = hyper
+    for name, grad in grads.items():  # Adam, as fused torch.optim.Adam computes it
+        step, exp_avg, exp_avg_sq = (states[name][k] for k in ("step", "exp_avg", "exp_avg_sq"))
+        step.add_(1)
+        exp_avg.lerp_(grad, 1 - beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        bias1, bias2 = (1 - beta ** step.double() for beta in (beta1, beta2))  # in float64, as Adam's
+        params[name].sub_(lr / bias1 * exp_avg / (exp_avg_sq.sqrt() / bias2.sqrt() + eps))
+    return pg_loss, v_loss, ms_loss[0] if ms_loss else None, log_ratio
 
-    def loss_fn(*inputs):
-        nonlocal compiled
-        if compiled is not None:
-            try:
-                return compiled(*inputs)
-            except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
-                reason = type(e).__name__
-                print(f"warning: --compile gave up ({reason}); the update goes on eager", file=sys.stderr)
-                compiled = None
-        return minibatch_loss(*inputs)
 
-    return loss_fn
+class CompiledStep:
+    """update()'s step_fn under --compile: functional_step compiled, reading the optimizer's state at each
+    call (a resume.pt loaded after the warm-up included); `calls` counts the compiled steps. Made before the
+    run folder, warmed up on a copy of the learner (a failure: a UsageError); if dynamo gives up later (past
+    its recompile limit, an error under fullgraph), one line says so and minibatch_step goes on."""
+
+    def __init__(self, args, learner):
+        print("--compile: warming up torch.compile on a copy of the nets ...", flush=True)
+        start = time.time()
+        # fullgraph: a graph break is an error; cpp_wrapper: the graph's calls from C++ (an update 7% faster)
+        self.compiled = torch.compile(functional_step, fullgraph=True, options={"cpp_wrapper": True})
+        self.nets, self.calls, batch_size = None, 0, args.num_envs * args.num_steps
+        data = torch.Generator().manual_seed(0)
+        agent, ms, optimizer = copy.deepcopy((learner.agent, learner.ms, learner.optimizer))  # draws nothing
+        obs_dim, act_dim = agent.obs_dim, agent.act_dim
+        dims = dict(advantages=(), behavior_lp=(), values=(), returns=(), nobs=(obs_dim,), actions=(act_dim,))
+        b = {k: torch.randn(batch_size, *dim, generator=data) for k, dim in dims.items()}
+        ms_states, ms_actions = (torch.randn(1000, dim, generator=data) for dim in (obs_dim, act_dim))
+        for dataset_tensor in (ms_states, ms_actions):  # Dataset_MS grows: one graph for every size
+            torch._dynamo.mark_dynamic(dataset_tensor, 0)
+        idx = torch.arange(batch_size // args.num_minibatches)
+        # idx.clone() as MS's indices, not idx itself: dynamo would guard on the two being one
+        ms_batch = (ms_states, ms_actions, idx.clone())
+        try:  # without MS (PPO, or Dataset_MS still empty), then with it
+            for warm_ms in (None, ms) if ms else (None,):
+                self.compiled_step(agent, warm_ms, optimizer, None, b, idx, ms_batch, 0.5, args)
+        except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
+            reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
+            raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
+        self.nets, self.calls, self.warmup_s = None, 0, time.time() - start  # the warm-up's copy goes
+
+    def __call__(self, *inputs):  # minibatch_step's
+        try:
+            return self.compiled_step(*inputs) if self.compiled else minibatch_step(*inputs)
+        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as e:
+            print(f"warning: --compile gave up ({type(e).__name__}); eager from here on", file=sys.stderr)
+            self.compiled = None
+            return minibatch_step(*inputs)
+
+    @torch.no_grad()  # in-place updates of parameters; torch.func.grad takes its gradient all the same
+    def compiled_step(self, agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
+        if self.nets is None or (self.nets["agent"], self.nets["ms"]) != (agent, ms):  # a new pair: MS joins
+            self.nets = StepNets(dict(agent=agent, ms=ms))
+            self.params = dict(self.nets.named_parameters())  # functional_call's names
+        for param in self.params.values():  # a parameter's first step: its state as fused Adam makes it
+            if not optimizer.state[param]:
+                zeros = torch.zeros_like(param)
+                optimizer.state[param].update(step=torch.zeros(()), exp_avg=zeros, exp_avg_sq=zeros.clone())
+        states = {name: optimizer.state[param] for name, param in self.params.items()}
+        group = optimizer.param_groups[0]
+        hyper = (torch.tensor(group["lr"], dtype=torch.float64), *group["betas"], group["eps"])
+        std = torch.tensor(std)  # a tensor, so that a decay of the std does not recompile
+        parts = self.compiled(self.nets, self.params, states, b, idx, ms_batch, std, hyper, args)
+        self.calls += 1
+        return parts
 
 
 # ----------------------------------------------------------------------------- logs and --resume
@@ -1085,15 +1130,18 @@ def read_resume(run_dir):
 
 
 def resume_args(args, argv):
-    """--resume: the saved run's flags; beside --resume only --progress and --torch-threads may be given."""
-    free = ("--resume", "--progress", "--no-progress", "--torch-threads")
-    others = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] not in free]
+    """--resume: the saved run's flags; beside --resume only --progress, --torch-threads and --compile or
+    --no-compile may be given (given, --compile's mode overrides the saved one; absent, the saved stays)."""
+    free = ("--resume", "--progress", "--no-progress", "--torch-threads", "--compile", "--no-compile")
+    flags = [a.split("=")[0] for a in argv if a.startswith("--")]
+    others = [flag for flag in flags if flag not in free]
     if others:
         raise UsageError(f"--resume goes on with the run's own flags: drop {' '.join(others)}")
     saved = read_resume(args.resume)["args"]
     run_dir = os.path.normpath(args.resume)
     location = {"output_dir": os.path.dirname(run_dir), "run_name": os.path.basename(run_dir)}
     given = {"progress": args.progress, "torch_threads": args.torch_threads, "resume": args.resume}
+    given["compile"] = args.compile if {"--compile", "--no-compile"} & set(flags) else saved["compile"]
     return Args(**{**saved, **given, **location})
 
 
@@ -1144,10 +1192,9 @@ def train(args):
     num_iterations = args.total_timesteps // batch_size
     threshold, threshold_source = fixed_threshold(args) if args.ms else (None, "none, MS is off (--no-ms)")
     learner = make_learner(args, obs_dim, act_dim, low, high)
-    warmup_s = None
     if args.compile:  # before the run folder: a failed compile leaves nothing behind
-        print("--compile: warming up torch.compile on throwaway data ...", flush=True)
-        learner.loss_fn, warmup_s = compile_loss(args, obs_dim, act_dim)
+        learner.step_fn = CompiledStep(args, learner)
+    warmup_s = learner.step_fn.warmup_s if args.compile else None
     run_name, run_dir = open_run(args)
     resumed_step = progress_bytes = None
     run = RunState(None, np.zeros(args.num_envs), np.zeros(args.num_envs, dtype=int), threshold)
@@ -1159,6 +1206,7 @@ def train(args):
         last_iteration, progress_bytes = state["iteration"], state["progress_bytes"]
         resumed_step = run.global_step
         run.resumed_at.append(resumed_step)
+    run.compiled_by_process.append(args.compile)
     print(describe_start(args, num_iterations, batch_size, threshold_source, resumed_step, warmup_s))
     # Each env's first episode from reset(seed + i); a resumed run starts new ones, seeded by its step too
     envs, run.next_obs = make_envs(args.env_id, args.num_envs, args.seed + run.global_step)
@@ -1171,6 +1219,7 @@ def train(args):
         wall_s = time.time() - start_time
         summary = make_summary(args, run, run_name, learner.ms_dataset, wall_s, interrupted, stamps)
         summary["resume_step"] = resume_step
+        summary["compiled_steps"] = learner.step_fn.calls if args.compile else None  # this process's
         save_json(summary, os.path.join(run_dir, "summary.json"))
         return summary
 
@@ -1253,6 +1302,7 @@ def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted, stamps):
     summary.update(sps=int(run.global_step / max(1e-9, sum(run.seconds.values()))))
     summary.update({f"time_{phase}_s": round(seconds, 3) for phase, seconds in run.seconds.items()})
     summary.update(wall_s=round(wall_s, 2), resumed_at_steps=run.resumed_at, compiled=args.compile)
+    summary.update(compiled_by_process=run.compiled_by_process)
     # interrupted: True until the run completes (a stop, or a run still going)
     return {**summary, "interrupted": interrupted, **stamps}
 

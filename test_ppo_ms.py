@@ -2036,49 +2036,58 @@ def test_eval_only_tests_into_a_new_folder_and_replaces_a_record_only_with_overw
 
 
 # ----------------------------------------------------------------------------- --compile
-def compiled_loss(args):
-    compiled, warmup_s = ppo_ms.compile_loss(args, 11, 3)
-    assert warmup_s > 0
-    return compiled
-
-
-def test_one_compiled_update_gives_the_eager_weights_within_float32_rounding(learning_rollout):
-    """The same update() from the same state (agent, MS, Adam, Dataset_MS, generators), eager and
-    compiled: every weight of agent and MS within 1e-6 of eager's (float32 rounding: a weight near 1 has
-    an ulp of 1.2e-7), where the update moves a weight by up to about 1e-2; eager's rerun is bit-equal."""
-    agent, r, args = learning_rollout
-    ms = make_mlp(agent.obs_dim, agent.act_dim, 0.01, True, generator=torch.Generator().manual_seed(5))
+def learner_pair(agent, args):
+    """make_learner's learner (its fused Adam) twice, and a CompiledStep for the second; Dataset_MS with
+    100 pairs. Returns (the two learners, the step, Dataset_MS)."""
     data = MSDataset(1000, 1)
-    for state in r.obs[:100, 0]:
-        data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
+    for state in np.random.default_rng(0).normal(size=(100, 1, agent.obs_dim)).astype(np.float32):
+        data.record(state, np.full((1, agent.act_dim), 0.5, np.float32))
     data.end_episode(0, 1.0, 0.0)
-    weights = {}
-    for mode in ("eager", "compiled", "eager again"):
-        net, ms_net = copy.deepcopy(agent), copy.deepcopy(ms)
-        mode_args = dataclasses.replace(args, compile=mode == "compiled")
-        loss_fn = compiled_loss(mode_args) if mode == "compiled" else ppo_ms.minibatch_loss
-        optimizer = torch.optim.Adam(
-            [*net.parameters(), *ms_net.parameters()], lr=args.learning_rate, eps=1e-5
-        )
-        b = prepare_batch(net, None, r, 0.5, mode_args)
-        torch.manual_seed(0)
-        stats = update(
-            net, ms_net, optimizer, b, data, 0.5, mode_args, torch.Generator().manual_seed(1), loss_fn
-        )
-        assert stats["ms_trained"]
-        weights[mode] = torch.cat([p.detach().flatten() for p in [*net.parameters(), *ms_net.parameters()]])
-    before = torch.cat([p.detach().flatten() for p in [*agent.parameters(), *ms.parameters()]])
-    moved = (weights["eager"] - before).abs().max().item()
-    gap = (weights["compiled"] - weights["eager"]).abs().max().item()
-    assert torch.equal(weights["eager"], weights["eager again"])
-    assert moved > 1e-3 and gap < 1e-6, (moved, gap)  # measured: moved 1.4e-2, gap 6e-8
+    learners = [ppo_ms.make_learner(args, agent.obs_dim, agent.act_dim, None, None) for _ in range(2)]
+    step = ppo_ms.CompiledStep(dataclasses.replace(args, compile=True), learners[1])
+    assert step.warmup_s > 0 and step.calls == 0  # the warm-up's steps are its copy's, not counted
+    return learners, step, data
 
 
-def test_compiled_runs_of_one_seed_are_the_same_run_and_a_resumed_one_compiles_again(
-    tmp_path, monkeypatch, capsys
-):
-    """Two --compile runs of one seed: the same progress.csv (but sps) and weights, agent and MS; the
-    start lines give the warm-up; a compiled run stopped and resumed compiles again and ends complete."""
+def test_compiled_updates_match_eager_within_float32_rounding(learning_rollout):
+    """Two update()s from one state, at two learning rates and two stds, eager and compiled: every weight and
+    exp_avg of agent and MS within 1e-6 of eager's, exp_avg_sq within 1e-6 of its own maximum, step equal;
+    every minibatch step ran compiled. An update moves a weight by about 1e-2."""
+    agent, r, args = learning_rollout
+    (eager, compiled), step, data = learner_pair(agent, args)
+    for learner in (eager, compiled):
+        learner.agent.load_state_dict(agent.state_dict())
+    for lr, std in ((3e-4, 0.5), (1e-4, 0.3)):
+        b = prepare_batch(agent, None, r, std, args)
+        for learner, step_fn in ((eager, ppo_ms.minibatch_step), (compiled, step)):
+            learner.optimizer.param_groups[0]["lr"] = lr
+            torch.manual_seed(int(lr * 1e4))  # the minibatches' permutation
+            stats = update(
+                learner.agent, learner.ms, learner.optimizer, b, data, std, args, learner.ms_rng, step_fn
+            )
+            assert stats["ms_trained"]
+    assert step.calls == 2 * args.update_epochs * args.num_minibatches
+    params = [[*learner.agent.parameters(), *learner.ms.parameters()] for learner in (eager, compiled)]
+    moved = max((p - q).abs().max().item() for p, q in zip(params[0], agent.parameters()))
+    assert moved > 1e-3, moved
+    for p, q in zip(*params):
+        a, c = eager.optimizer.state[p], compiled.optimizer.state[q]
+        assert (p - q).abs().max() < 1e-6 and (a["exp_avg"] - c["exp_avg"]).abs().max() < 1e-6
+        assert (a["exp_avg_sq"] - c["exp_avg_sq"]).abs().max() <= 1e-6 * a["exp_avg_sq"].max()
+        assert torch.equal(a["step"], c["step"]) and a["step"].dtype == c["step"].dtype
+    # The optimizer's state is the optimizer's: saved, loaded and read back in its own format
+    assert eager.optimizer.state_dict()["param_groups"] == compiled.optimizer.state_dict()["param_groups"]
+    assert equal_states(
+        *[
+            {k: sorted(s) for k, s in learner.optimizer.state_dict()["state"].items()}
+            for learner in (eager, compiled)
+        ]
+    )
+
+
+def test_compiled_runs_of_one_seed_are_the_same_run_and_every_step_ran_compiled(tmp_path, capsys):
+    """Two --compile runs of one seed: the same progress.csv (but sps) and weights, agent and MS; the start
+    lines give the warm-up; summary.json counts every minibatch step as compiled (none ran eager)."""
     runs = []
     for name in ("a", "b"):
         ppo_ms.train(tiny_args(tmp_path, run_name=name, ms_threshold=-1e9, compile=True))
@@ -2089,37 +2098,75 @@ def test_compiled_runs_of_one_seed_are_the_same_run_and_a_resumed_one_compiles_a
     (rows_a, ckpt_a), (rows_b, ckpt_b) = runs
     assert rows_a == rows_b and rows_a[-1]["ms_active"] == "1"
     assert equal_states(ckpt_a["agent"], ckpt_b["agent"]) and equal_states(ckpt_a["ms"], ckpt_b["ms"])
-    assert json.loads((tmp_path / "a" / "summary.json").read_text())["compiled"] is True
-    interrupted_run(tmp_path / "resumed", monkeypatch, compile=True)
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["compiled"] is True and summary["compiled_by_process"] == [True]
+    assert summary["compiled_steps"] == 4 * TINY["update_epochs"] * TINY["num_minibatches"]
+
+
+@pytest.mark.parametrize("first, then", [(True, False), (False, True), (True, None)])
+def test_a_run_resumes_in_the_mode_asked_for_with_every_step_once(tmp_path, monkeypatch, capsys, first, then):
+    """--resume with --compile or --no-compile overrides the saved mode, without it the saved mode stays;
+    summary.json records each process's mode, and progress.csv holds every step once."""
+    interrupted_run(tmp_path, monkeypatch, compile=first)
     capsys.readouterr()
-    ppo_ms.main(["--resume", str(tmp_path / "resumed" / "run"), "--no-progress"])
+    mode = [] if then is None else ["--compile" if then else "--no-compile"]
+    ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress", *mode])
     out = capsys.readouterr().out
-    assert "warm-up" in out and "resumed from step 384" in out
-    assert [int(r["global_step"]) for r in load_progress(tmp_path / "resumed" / "run")] == [
-        128 * k for k in range(1, 9)
-    ]
-    assert "_orig_mod" not in str(load_ckpt(tmp_path / "resumed" / "run").keys())
+    resumed = first if then is None else then
+    assert ("warm-up" in out) == resumed and "resumed from step 384" in out
+    assert [int(r["global_step"]) for r in load_progress(tmp_path / "run")] == [128 * k for k in range(1, 9)]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["compiled_by_process"] == [first, resumed] and summary["compiled"] is resumed
+    assert summary["compiled_steps"] == (
+        5 * TINY["update_epochs"] * TINY["num_minibatches"] if resumed else None
+    )
+    assert not summary["interrupted"] and "_orig_mod" not in str(load_ckpt(tmp_path / "run").keys())
 
 
-def test_the_warm_up_leaves_the_generators_alone_and_a_fallback_says_so(capsys):
-    """compile_loss draws nothing from the run's generators; past dynamo's recompile limit the loss goes
-    on eager, said in one line, and gives eager's values."""
+def test_a_compiled_resume_reads_the_optimizer_as_loaded_and_updates_as_eager_does(tmp_path, monkeypatch):
+    """One resume.pt, resumed with --compile and with --no-compile: the compiled step, made before the file
+    is loaded, reads Adam's state as loaded (not a warm-up's), so the two first updates agree within 1e-6."""
+    interrupted_run(tmp_path, monkeypatch, iterations=7)  # eager; resume.pt after iteration 7 of 8
+    (tmp_path / "twin").mkdir()
+    shutil.copytree(tmp_path / "run", tmp_path / "twin" / "run")
+    ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress", "--compile"])
+    ppo_ms.main(["--resume", str(tmp_path / "twin" / "run"), "--no-progress"])
+    compiled, eager = load_ckpt(tmp_path / "run"), load_ckpt(tmp_path / "twin" / "run")
+    for part in ("agent", "ms"):
+        for key, tensor in eager[part].items():
+            assert (tensor - compiled[part][key]).abs().max() < 1e-6, (part, key)
+
+
+def test_the_warm_up_leaves_the_generators_alone_and_a_fallback_says_so_once(capsys):
+    """CompiledStep's warm-up draws nothing from the run's generators; past dynamo's recompile limit the step
+    goes on eager, said in one line once: the next call does not try again, and it gives eager's values."""
     torch._dynamo.reset()  # no graph of the tests before: the one with MS must be a recompile
+    args = Args(env_id="Hopper-v4", compile=True, ms=False)
+    learner = ppo_ms.make_learner(args, 11, 3, None, None)
     states = (random.getstate(), np.random.get_state()[1].copy(), torch.get_rng_state())
-    compiled = compiled_loss(Args(env_id="Hopper-v4", compile=True, ms=False))
+    step = ppo_ms.CompiledStep(args, learner)
     assert states[0] == random.getstate() and np.array_equal(states[1], np.random.get_state()[1])
     assert torch.equal(states[2], torch.get_rng_state())
-    loss_fn = ppo_ms.eager_when_dynamo_gives_up(compiled)
-    agent, ms = Agent(11, 3), make_mlp(11, 3, 0.01, True)
+    ms = make_mlp(11, 3, 0.01, True)
+    eager_agent, eager_ms = copy.deepcopy(learner.agent), copy.deepcopy(ms)
+    optimizers = [
+        torch.optim.Adam([*a.parameters(), *m.parameters()], fused=True)
+        for a, m in ((learner.agent, ms), (eager_agent, eager_ms))
+    ]
     b = {k: torch.randn(2048) for k in ("advantages", "behavior_lp", "values", "returns")}
     b.update(nobs=torch.randn(2048, 11), actions=torch.randn(2048, 3))
-    inputs = (agent, ms, b, torch.arange(64), torch.randn(500, 11), torch.randn(500, 3), torch.arange(64))
-    args = Args(env_id="Hopper-v4", compile=True)
+    ms_batch = (torch.randn(500, 11), torch.randn(500, 3), torch.arange(64))
     with pytest.MonkeyPatch.context() as m:
         m.setattr(torch._dynamo.config, "recompile_limit", 1)  # the graph with MS would be the second
-        loss = loss_fn(*inputs, torch.tensor(0.5), args)[0]
-    assert capsys.readouterr().err.count("warning: --compile gave up") == 1
-    assert torch.equal(loss, ppo_ms.minibatch_loss(*inputs, torch.tensor(0.5), args)[0])
+        for _ in range(2):
+            for (agent, net), optimizer, step_fn in zip(
+                ((learner.agent, ms), (eager_agent, eager_ms)), optimizers, (step, ppo_ms.minibatch_step)
+            ):
+                param_lists = [list(agent.parameters()), list(net.parameters())]
+                step_fn(agent, net, optimizer, param_lists, b, torch.arange(64), ms_batch, 0.5, args)
+    assert capsys.readouterr().err.count("warning: --compile gave up") == 1 and step.calls == 0
+    assert equal_states(learner.agent.state_dict(), eager_agent.state_dict())
+    assert equal_states(ms.state_dict(), eager_ms.state_dict())
 
 
 def test_compile_without_a_cxx_compiler_is_one_error_line_and_leaves_no_folder(tmp_path):

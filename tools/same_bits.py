@@ -42,6 +42,9 @@ NOT_COMPARED = {
     "wall_s",
     "machine",
     "compiled",
+    # --compile's record: each process's mode, and how many minibatch steps ran compiled (null when eager)
+    "compiled_by_process",
+    "compiled_steps",
 }
 
 
