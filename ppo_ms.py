@@ -518,8 +518,7 @@ def clip_grad_norms_(grad_lists, max_norm):
 
 
 def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
-    """One gradient step on minibatch `idx` (and MS's pairs ms_batch): minibatch_loss, its gradient, a norm
-    clip per net (param_lists: the agent's, MS's), Adam. Returns (pg_loss, v_loss, ms_loss, log_ratio)."""
+    """A step of update(): minibatch_loss, its gradient, a norm clip per net (param_lists), Adam."""
     loss, *parts = minibatch_loss(agent, ms, b, idx, *ms_batch, std, args)
     for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
         param.grad = None
@@ -1008,23 +1007,20 @@ def evaluate_checkpoint(args):
 
 
 # ----------------------------------------------------------------------------- --compile
-# update()'s minibatch step as one torch.compile call. Eager, a step is a dozen calls (the loss, the autograd
-# engine, the clips, Adam), each with its own dispatch; compiled, one graph: the gradient by torch.func.grad,
-# the clips and Adam written out, in place on the run's own parameters and the optimizer's own moments.
 class StepNets(nn.ModuleDict):  # {"agent", "ms"} as one module, its forward minibatch_loss: functional_call's
     def forward(self, *inputs):  # torch.func.grad's aux holds tensors only: no ms_loss without MS
         loss, *parts = minibatch_loss(self["agent"], self["ms"], *inputs)
         return loss, [part for part in parts if part is not None]
 
 
-def functional_step(nets, params, states, b, idx, ms_batch, std, hyper, args):
-    """minibatch_step's arithmetic on {name: parameter} and {name: its Adam state}, written in place."""
+def functional_step(nets, params, states, b, idx, ms_batch, numbers, args):
+    """minibatch_step on {name: parameter} and {name: Adam's state}, in place; numbers: std, lr, betas, eps"""
+    std, lr, beta1, beta2, eps = numbers
     grads, (pg_loss, v_loss, *ms_loss, log_ratio) = torch.func.grad(
         lambda named: torch.func.functional_call(nets, named, (b, idx, *ms_batch, std, args)), has_aux=True
     )(params)
     by_net = [[g for k, g in grads.items() if k.split(".")[0] == net] for net in ("agent", "ms")]
     clip_grad_norms_([grads for grads in by_net if grads], args.max_grad_norm)  # as minibatch_step's
-    lr, beta1, beta2, eps = hyper
     for name, grad in grads.items():  # Adam, as fused torch.optim.Adam computes it
         step, exp_avg, exp_avg_sq = (states[name][k] for k in ("step", "exp_avg", "exp_avg_sq"))
         step.add_(1)
@@ -1036,17 +1032,19 @@ def functional_step(nets, params, states, b, idx, ms_batch, std, hyper, args):
 
 
 class CompiledStep:
-    """update()'s step_fn under --compile: functional_step compiled, reading the optimizer's state at each
-    call (a resume.pt loaded after the warm-up included); `calls` counts the compiled steps. Made before the
-    run folder, warmed up on a copy of the learner (a failure: a UsageError); if dynamo gives up later (past
-    its recompile limit, an error under fullgraph), one line says so and minibatch_step goes on."""
+    """update()'s step_fn under --compile: its minibatch step as one call. Eager, a step is a dozen calls (the
+    loss, the autograd engine, the clips, Adam), each with its own dispatch; here functional_step compiled,
+    one graph, on the run's own parameters and the optimizer's state as it is at each call (a resume.pt loaded
+    after the warm-up included). `calls` counts the compiled steps. Made before the run folder, warmed up on
+    a copy of the learner (a failure: a UsageError); if dynamo gives up later (past its recompile limit, an
+    error under fullgraph), one line says so and minibatch_step goes on."""
 
     def __init__(self, args, learner):
         print("--compile: warming up torch.compile on a copy of the nets ...", flush=True)
         start = time.time()
         # fullgraph: a graph break is an error; cpp_wrapper: the graph's calls from C++ (an update 7% faster)
         self.compiled = torch.compile(functional_step, fullgraph=True, options={"cpp_wrapper": True})
-        self.nets, self.calls, batch_size = None, 0, args.num_envs * args.num_steps
+        self.pair, self.calls, batch_size = None, 0, args.num_envs * args.num_steps
         data = torch.Generator().manual_seed(0)
         agent, ms, optimizer = copy.deepcopy((learner.agent, learner.ms, learner.optimizer))  # draws nothing
         obs_dim, act_dim = agent.obs_dim, agent.act_dim
@@ -1056,15 +1054,14 @@ class CompiledStep:
         for dataset_tensor in (ms_states, ms_actions):  # Dataset_MS grows: one graph for every size
             torch._dynamo.mark_dynamic(dataset_tensor, 0)
         idx = torch.arange(batch_size // args.num_minibatches)
-        # idx.clone() as MS's indices, not idx itself: dynamo would guard on the two being one
-        ms_batch = (ms_states, ms_actions, idx.clone())
+        ms_batch = (ms_states, ms_actions, idx.clone())  # a clone: dynamo would guard on one idx twice
         try:  # without MS (PPO, or Dataset_MS still empty), then with it
             for warm_ms in (None, ms) if ms else (None,):
                 self.compiled_step(agent, warm_ms, optimizer, None, b, idx, ms_batch, 0.5, args)
         except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
             reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
             raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
-        self.nets, self.calls, self.warmup_s = None, 0, time.time() - start  # the warm-up's copy goes
+        self.pair, self.calls, self.warmup_s = None, 0, time.time() - start  # the warm-up's copy goes
 
     def __call__(self, *inputs):  # minibatch_step's
         try:
@@ -1076,18 +1073,17 @@ class CompiledStep:
 
     @torch.no_grad()  # in-place updates of parameters; torch.func.grad takes its gradient all the same
     def compiled_step(self, agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
-        if self.nets is None or (self.nets["agent"], self.nets["ms"]) != (agent, ms):  # a new pair: MS joins
-            self.nets = StepNets(dict(agent=agent, ms=ms))
+        if (agent, ms) != self.pair:  # a new learner, or MS joins
+            self.pair, self.nets = (agent, ms), StepNets(dict(agent=agent, ms=ms))
             self.params = dict(self.nets.named_parameters())  # functional_call's names
         for param in self.params.values():  # a parameter's first step: its state as fused Adam makes it
             if not optimizer.state[param]:
                 zeros = torch.zeros_like(param)
                 optimizer.state[param].update(step=torch.zeros(()), exp_avg=zeros, exp_avg_sq=zeros.clone())
         states = {name: optimizer.state[param] for name, param in self.params.items()}
-        group = optimizer.param_groups[0]
-        hyper = (torch.tensor(group["lr"], dtype=torch.float64), *group["betas"], group["eps"])
-        std = torch.tensor(std)  # a tensor, so that a decay of the std does not recompile
-        parts = self.compiled(self.nets, self.params, states, b, idx, ms_batch, std, hyper, args)
+        lr = torch.tensor(optimizer.param_groups[0]["lr"], dtype=torch.float64)  # tensors: no recompile
+        numbers = (torch.tensor(std), lr, *optimizer.defaults["betas"], optimizer.defaults["eps"])
+        parts = self.compiled(self.nets, self.params, states, b, idx, ms_batch, numbers, args)
         self.calls += 1
         return parts
 
@@ -1133,15 +1129,14 @@ def resume_args(args, argv):
     """--resume: the saved run's flags; beside --resume only --progress, --torch-threads and --compile or
     --no-compile may be given (given, --compile's mode overrides the saved one; absent, the saved stays)."""
     free = ("--resume", "--progress", "--no-progress", "--torch-threads", "--compile", "--no-compile")
-    flags = [a.split("=")[0] for a in argv if a.startswith("--")]
-    others = [flag for flag in flags if flag not in free]
+    others = [a.split("=")[0] for a in argv if a.startswith("--") and a.split("=")[0] not in free]
     if others:
         raise UsageError(f"--resume goes on with the run's own flags: drop {' '.join(others)}")
     saved = read_resume(args.resume)["args"]
     run_dir = os.path.normpath(args.resume)
     location = {"output_dir": os.path.dirname(run_dir), "run_name": os.path.basename(run_dir)}
     given = {"progress": args.progress, "torch_threads": args.torch_threads, "resume": args.resume}
-    given["compile"] = args.compile if {"--compile", "--no-compile"} & set(flags) else saved["compile"]
+    given["compile"] = args.compile if {"--compile", "--no-compile"} & set(argv) else saved["compile"]
     return Args(**{**saved, **given, **location})
 
 

@@ -49,7 +49,7 @@ def raw_sps(env_id, steps, warmup=2048):
 
 
 def trained(trainer, env_id, iterations, threads, flags):
-    """(rollout s, update s, warm-up s or None) of one run in its own process."""
+    """(rollout s, update s, wall s, warm-up s or None) of one run in its own process."""
     with tempfile.TemporaryDirectory() as tmp:
         command = [sys.executable, str(Path(trainer, "ppo_ms.py")), "--env-id", env_id, *flags]
         command += ["--total-timesteps", str(STEPS * iterations), "--no-progress", "--eval-episodes", "0"]
@@ -60,16 +60,18 @@ def trained(trainer, env_id, iterations, threads, flags):
             raise SystemExit(f"{' '.join(command)} failed:\n{done.stderr[-2000:]}")
         s = json.loads(Path(tmp, "bench", "summary.json").read_text())
     warmup = re.search(r"warm-up ([0-9.]+) s", done.stdout)
-    return s["time_rollout_s"], s["time_update_s"], float(warmup.group(1)) if warmup else None
+    return s["time_rollout_s"], s["time_update_s"], s["wall_s"], float(warmup.group(1)) if warmup else None
 
 
 def steady_state(trainer, env_id, iterations, threads, flags):
-    """Iterations 3..N: {sps, rollout_us, update_us (a step), minibatch_us, warmup_s}."""
-    r2, u2, _ = trained(trainer, env_id, 2, threads, flags)
-    rn, un, warmup = trained(trainer, env_id, iterations, threads, flags)
+    """Iterations 3..N: {sps, rollout_us, update_us (a step), minibatch_us, warmup_s, timed}; timed: the
+    share of the two runs' wall_s difference that the rollout and update timers cover (the rest: records)."""
+    r2, u2, w2, _ = trained(trainer, env_id, 2, threads, flags)
+    rn, un, wn, warmup = trained(trainer, env_id, iterations, threads, flags)
     steps = STEPS * (iterations - 2)
     rollout, update = rn - r2, un - u2
     return {
+        "timed": (rollout + update) / (wn - w2),
         "sps": steps / (rollout + update),
         "rollout_us": rollout / steps * 1e6,
         "update_us": update / steps * 1e6,
@@ -130,7 +132,7 @@ def main():
     )
     print("and microseconds per env step (rollout, update) and per minibatch step")
     header = f"{'env':<16}{'configuration':<17}{'steps/s [range]':>22}{'of raw':>8}"
-    print(header + f"{'rollout us':>12}{'update us':>11}{'minibatch us':>14}{'warm-up s':>11}")
+    print(header + f"{'rollout us':>12}{'update us':>11}{'minibatch us':>14}{'warm-up s':>11}{'timed':>7}")
     for env in a.envs:
         for name in ["raw", *configs]:
             runs = results[(env, name)]
@@ -142,6 +144,7 @@ def main():
                 line += f"{med(env, name, 'minibatch_us'):>14.0f}"
                 warmups = [r["warmup_s"] for r in runs if r["warmup_s"] is not None]
                 line += f"{np.median(warmups):>11.1f}" if warmups else f"{'':>11}"
+                line += f"{min(r['timed'] for r in runs):>7.0%}"
             print(line)
         print("ratios of the medians:")
         pairs = [
@@ -160,6 +163,7 @@ def main():
             if x in configs and y in configs:
                 print(f"  {x} / {y}: {med(env, x, 'sps') / med(env, y, 'sps'):.2f}x the steps per second")
     print("\nminibatch us: the update's time over its minibatch steps (the batch's preparation included)")
+    print("timed: the least share, over repeats, of the wall-clock difference the two timers cover")
 
 
 if __name__ == "__main__":

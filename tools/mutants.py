@@ -8,6 +8,9 @@ PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
 MS_LOSS = "ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
+RESUME_MODE = (
+    'given["compile"] = args.compile if {"--compile", "--no-compile"} & set(argv) else saved["compile"]'
+)
 PPO_VALUES = '    x = values_of(groups, (env, "ppo", preset), unit_score)'
 MUTANTS = {
     "ppo_ms.py": [
@@ -180,11 +183,15 @@ MUTANTS = {
             PENALTY,
             'loss = loss - args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()',
         ),
-        ("no gradient clipping", "clip_grad_norms_(param_lists, args.max_grad_norm)", "pass"),
+        (
+            "no gradient clipping",
+            "clip_grad_norms_([[p.grad for p in params] for params in param_lists], args.max_grad_norm)",
+            "pass",
+        ),
         ("MS's gradient not clipped", "param_lists.append(list(ms.parameters()))", "pass"),
         (
             "one norm over agent and MS together",
-            "norms[start : start + len(net_grads)]",
+            "norms[start : start + len(grads)]",
             "norms",
         ),
         ("norm_adv ignored", "if args.norm_adv:", "if False:"),
@@ -390,6 +397,82 @@ MUTANTS = {
             "initial=done_steps",
             "initial=0",
         ),
+    ],
+    # --compile's one-call minibatch step, run against the tests of --compile (COMPILE in mutate.py)
+    "ppo_ms.py (--compile)": [
+        (
+            "compiled: no gradient clipping",
+            "clip_grad_norms_([grads for grads in by_net if grads], args.max_grad_norm)",
+            "pass",
+        ),
+        (
+            "compiled: one norm over agent and MS together",
+            'by_net = [[g for k, g in grads.items() if k.split(".")[0] == net] for net in ("agent", "ms")]',
+            "by_net = [list(grads.values())]",
+        ),
+        ("compiled: Adam's step count not written back", "step.add_(1)", "step = step + 1"),
+        (
+            "compiled: exp_avg not written back",
+            "exp_avg.lerp_(grad, 1 - beta1)",
+            "exp_avg = exp_avg.lerp(grad, 1 - beta1)",
+        ),
+        (
+            "compiled: exp_avg_sq not written back",
+            "exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)",
+            "exp_avg_sq = exp_avg_sq.mul(beta2).addcmul(grad, grad, value=1 - beta2)",
+        ),
+        (
+            "compiled: Adam's first moment in place of the gradient's square",
+            "exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)",
+            "exp_avg_sq.mul_(beta2).addcmul_(grad, grad.abs(), value=1 - beta2)",
+        ),
+        (
+            "compiled: the optimizer's state copied at the warm-up, not read at each call",
+            "states = {name: optimizer.state[param] for name, param in self.params.items()}",
+            "states = self.__dict__.setdefault('s', {n: optimizer.state[p] for n, p in self.params.items()})",
+        ),
+        (
+            "compiled: the learning rate of the warm-up, not the annealed one",
+            'lr = torch.tensor(optimizer.param_groups[0]["lr"], dtype=torch.float64)',
+            "lr = torch.tensor(3e-4, dtype=torch.float64)",
+        ),
+        (
+            "compiled: the std of the warm-up, not the rollout's",
+            "numbers = (torch.tensor(std), lr,",
+            "numbers = (torch.tensor(0.5), lr,",
+        ),
+        (
+            "compiled: the update silently eager",
+            "return self.compiled_step(*inputs) if self.compiled else minibatch_step(*inputs)",
+            "return minibatch_step(*inputs)",
+        ),
+        (
+            "compiled: a fallback tries again at every call",
+            "            self.compiled = None",
+            "            pass",
+        ),
+        (
+            "compiled: a fallback said nowhere",
+            'print(f"warning: --compile gave up ({type(e).__name__}); eager from here on", file=sys.stderr)',
+            "pass",
+        ),
+        ("compiled: the compiled steps not counted", "self.calls += 1", "pass"),
+        (
+            "compiled: the warm-up's nets kept for the run (its copy trained, not the learner)",
+            "self.pair, self.calls, self.warmup_s = None, 0, time.time() - start",
+            "self.calls, self.warmup_s = 0, time.time() - start",
+        ),
+        (
+            "--resume ignores --compile and --no-compile",
+            RESUME_MODE,
+            'given["compile"] = saved["compile"]',
+        ),
+        (
+            "--resume forgets the saved mode when no flag is given",
+            RESUME_MODE,
+            'given["compile"] = args.compile',
+        ),
+        ("a process's mode not recorded", "run.compiled_by_process.append(args.compile)", "pass"),
     ],
     "tools/reporting/runs.py": [
         (

@@ -1,9 +1,10 @@
 """Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, tools/reporting/,
 declared_tests.py or run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
-116 mutants (tools/mutants.py): 72 in ppo_ms.py (Eq. 4.1-4.5, Dataset_MS, GAE and bootstrapping, the
+133 mutants (tools/mutants.py): 72 in ppo_ms.py (Eq. 4.1-4.5, Dataset_MS, GAE and bootstrapping, the
 scalers, the update's arithmetic, the flags' checks, the saved agent, the noisy test, and --resume, the run
 folder and the test's records), 28 more in its stops, --resume and records run against those tests (the CLI
-and signal ones too), 11 in tools/reporting/, 4 in declared_tests.py, 1 in run_all.sh.
+and signal ones too), 17 in --compile's one-call step and its resumes run against --compile's tests, 11 in
+tools/reporting/, 4 in declared_tests.py, 1 in run_all.sh.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
     python tools/mutate.py --only 3 7                           # some of them
@@ -60,9 +61,12 @@ STOPS = (
     "(resume or stop or sigint or sigterm or killed or eval_only or bad_input or capture_video_without or "
     "progress_bar or exception) and not compile"
 )
+# The tests of --compile: its one-call step, its resumes across modes, its fallback and its error line
+COMPILE = "compile or resumes_in_the_mode or warm_up"
 TESTS = {
     "ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"],
     "ppo_ms.py (stops, resume, records)": ["-k", STOPS, "test_ppo_ms.py"],
+    "ppo_ms.py (--compile)": ["-k", COMPILE, "test_ppo_ms.py"],
     **dict.fromkeys([path for path in MUTANTS if path.startswith("tools/")], TOOLING_TESTS),
     "run_all.sh": ["tools/test_report.py"],
 }
