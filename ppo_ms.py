@@ -506,15 +506,16 @@ def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
     return loss, pg_loss, v_loss, ms_loss, log_ratio
 
 
-def clip_grad_norms_(grad_lists, max_norm):
-    """nn.utils.clip_grad_norm_ on each list of gradients (the agent's, MS's: a norm each, as the method has
-    it), its arithmetic in one pass: the same bits with a third of the calls."""
-    norms = torch._foreach_norm([grad for grads in grad_lists for grad in grads], 2.0)
+def clip_grad_norms_(param_lists, max_norm):
+    """nn.utils.clip_grad_norm_ on each list of parameters (the agent's, MS's: a norm each, as the method
+    has it), its arithmetic in one pass: the same bits with a third of the calls."""
+    grads = [[p.grad for p in params] for params in param_lists]
+    norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
     start = 0
-    for grads in grad_lists:
-        total_norm = torch.linalg.vector_norm(torch.stack(norms[start : start + len(grads)]), 2.0)
-        torch._foreach_mul_(grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
-        start += len(grads)
+    for net_grads in grads:
+        total_norm = torch.linalg.vector_norm(torch.stack(norms[start : start + len(net_grads)]), 2.0)
+        torch._foreach_mul_(net_grads, torch.clamp(max_norm / (total_norm + 1e-6), max=1.0))
+        start += len(net_grads)
 
 
 def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
@@ -523,7 +524,7 @@ def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, std, arg
     for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
         param.grad = None
     loss.backward()
-    clip_grad_norms_([[p.grad for p in params] for params in param_lists], args.max_grad_norm)
+    clip_grad_norms_(param_lists, args.max_grad_norm)
     optimizer.step()
     return parts
 
@@ -1020,7 +1021,9 @@ def functional_step(nets, params, states, b, idx, ms_batch, numbers, args):
         lambda named: torch.func.functional_call(nets, named, (b, idx, *ms_batch, std, args)), has_aux=True
     )(params)
     by_net = [[g for k, g in grads.items() if k.split(".")[0] == net] for net in ("agent", "ms")]
-    clip_grad_norms_([grads for grads in by_net if grads], args.max_grad_norm)  # as minibatch_step's
+    for net_grads in filter(None, by_net):  # clip_grad_norms_ (a norm a net) with inductor's own norms
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in net_grads]))
+        torch._foreach_mul_(net_grads, torch.clamp(args.max_grad_norm / (norm + 1e-6), max=1.0))
     for name, grad in grads.items():  # Adam, as fused torch.optim.Adam computes it
         step, exp_avg, exp_avg_sq = (states[name][k] for k in ("step", "exp_avg", "exp_avg_sq"))
         step.add_(1)

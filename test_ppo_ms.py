@@ -2196,12 +2196,12 @@ def test_compile_without_a_cxx_compiler_is_one_error_line_and_leaves_no_folder(t
 
 # ----------------------------------------------------------------------------- the file's shape
 def test_the_file_keeps_its_line_budget_with_the_method_first():
-    """ppo_ms.py, as `ruff format` writes it (CI checks that it is), is at most 1,395 lines; one divider
+    """ppo_ms.py, as `ruff format` writes it (CI checks that it is), is at most 1,398 lines; one divider
     ends the method's part within the first 750, so that a student can stop reading there."""
     with open(ppo_ms.__file__) as f:
         lines = f.read().splitlines()
     dividers = [
         n for n, line in enumerate(lines, 1) if line.startswith("# ============ The method ends here")
     ]
-    assert len(lines) <= 1395, f"{len(lines)} lines"
+    assert len(lines) <= 1398, f"{len(lines)} lines"
     assert len(dividers) == 1 and dividers[0] <= 750, dividers

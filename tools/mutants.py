@@ -183,15 +183,11 @@ MUTANTS = {
             PENALTY,
             'loss = loss - args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()',
         ),
-        (
-            "no gradient clipping",
-            "clip_grad_norms_([[p.grad for p in params] for params in param_lists], args.max_grad_norm)",
-            "pass",
-        ),
+        ("no gradient clipping", "clip_grad_norms_(param_lists, args.max_grad_norm)", "pass"),
         ("MS's gradient not clipped", "param_lists.append(list(ms.parameters()))", "pass"),
         (
             "one norm over agent and MS together",
-            "norms[start : start + len(grads)]",
+            "norms[start : start + len(net_grads)]",
             "norms",
         ),
         ("norm_adv ignored", "if args.norm_adv:", "if False:"),
@@ -402,7 +398,7 @@ MUTANTS = {
     "ppo_ms.py (--compile)": [
         (
             "compiled: no gradient clipping",
-            "clip_grad_norms_([grads for grads in by_net if grads], args.max_grad_norm)",
+            "torch._foreach_mul_(net_grads, torch.clamp(args.max_grad_norm / (norm + 1e-6), max=1.0))",
             "pass",
         ),
         (
