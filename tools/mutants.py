@@ -454,9 +454,9 @@ MUTANTS = {
         ),
         ("compiled: the compiled steps not counted", "self.calls += 1", "pass"),
         (
-            "compiled: the warm-up's nets kept for the run (its copy trained, not the learner)",
-            "self.pair, self.calls, self.warmup_s = None, 0, time.time() - start",
-            "self.calls, self.warmup_s = 0, time.time() - start",
+            "compiled: Adam's eps inside the square root",
+            "(exp_avg_sq.sqrt() / bias2.sqrt() + eps)",
+            "(exp_avg_sq / bias2 + eps).sqrt()",
         ),
         (
             "--resume ignores --compile and --no-compile",
