@@ -83,8 +83,9 @@ def gaussian_logprob(action, mean, std):
 
 
 def entropy_of(std, act_dim):
-    """Eq. 3.4's entropy S of N(mean, std^2 I): with the fixed std of Table 1, a constant (detail 1)."""
-    return act_dim * (0.5 + 0.5 * math.log(2 * math.pi) + log_of(std))
+    """Eq. 3.4's entropy S of N(mean, std^2 I) over the action's dims: constant for a fixed std (detail 1)."""
+    per_dim = 0.5 + 0.5 * math.log(2 * math.pi) + log_of(std)
+    return per_dim.sum() if torch.is_tensor(std) and std.dim() else act_dim * per_dim
 
 
 def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
@@ -208,13 +209,14 @@ def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
 class Agent(nn.Module):
     """Sec. 4's actor-critic, its normaliser, and the env's action bounds (None: they are [-1, 1])."""
 
-    def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None):
+    def __init__(self, obs_dim, act_dim, norm_obs=True, low=None, high=None, learned_std=False):
         super().__init__()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.low, self.high = low, high
         self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
         self.critic = make_mlp(obs_dim, 1, 1.0, tanh_out=False)
         self.actor_mean = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True)
+        self.actor_logstd = nn.Parameter(torch.zeros(act_dim)) if learned_std else None  # CleanRL's, from 0
 
     def mean_action(self, raw_obs):
         return self.actor_mean(self.obs_norm(raw_obs))
@@ -381,6 +383,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
     noise = torch.randn((T, N, agent.act_dim)).numpy()
+    draw_std = std.numpy() if torch.is_tensor(std) else std  # a learned std (a tensor) as numpy, as the means
     use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms else np.ones((T, N), bool)
     r = Rollout(
         obs=np.zeros((T, N, agent.obs_dim), np.float32),
@@ -399,7 +402,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         if ms and ms_draws[step]:  # MS's mean only where MS draws
             mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
-        action = mean + std * noise[step]
+        action = mean + draw_std * noise[step]
         r.actions[step] = action
         policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
         if ms_dataset is not None:  # each env's episode in progress, clipped actions (detail 5)
@@ -486,6 +489,7 @@ def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
     nobs = b["nobs"][idx]
     new_mean = agent.actor_mean(nobs)
     new_value = agent.critic(nobs).view(-1)
+    std = std if agent.actor_logstd is None else agent.actor_logstd.exp()  # learned: the std being trained
     new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std)
     mb_advantages = b["advantages"][idx]
     if args.norm_adv:
@@ -566,7 +570,7 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, step_fn=minib
     return {
         "policy_loss": pg_loss.item(),
         "value_loss": v_loss.item(),
-        "entropy": entropy_of(std, act_dim),
+        "entropy": float(entropy_of(std, act_dim)),  # at the std that drew the rollout
         "approx_kl": kl.item(),
         "ms_loss": "" if ms_loss is None else ms_loss.item(),
         "ms_trained": train_ms,
@@ -629,7 +633,7 @@ def make_learner(args, obs_dim, act_dim, low, high):
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.torch_threads)
     ms_rng = torch.Generator().manual_seed(args.seed + MS_SEED_OFFSET)
-    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high)
+    agent = Agent(obs_dim, act_dim, args.norm_obs, low, high, args.std_mode == "learned")
     ms = None
     params = list(agent.parameters())
     if args.ms:  # MS: the actor's architecture (Sec. 4), its weights drawn from ms_rng
@@ -652,8 +656,10 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     remaining = 1.0 - (iteration - 1.0) / num_iterations if args.anneal_lr else 1.0  # linear, to 0
     lr = args.learning_rate * remaining
     learner.optimizer.param_groups[0]["lr"] = lr  # one group holds agent and MS
-    # Fig. 2: one fixed std for agent and MS through the rollout, set by env steps (detail 4)
-    std = std_schedule(run.global_step, *std_params(args))
+    # Fig. 2: one std for agent and MS through the rollout: Table 1's, set by env steps (detail 4), or with
+    # --std-mode learned the agent's own as it is at the rollout's start (a tensor, a std per action dim)
+    fixed = agent.actor_logstd is None
+    std = std_schedule(run.global_step, *std_params(args)) if fixed else agent.actor_logstd.detach().exp()
     # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
     ms_active = run.ms_trained
     if ms_active and run.ms_active_from is None:
@@ -683,7 +689,7 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     return {
         "global_step": run.global_step,
         "episodic_return": np.mean(returns) if returns else "",
-        "std": std,
+        "std": std if fixed else float(std.mean()),  # learned: the mean over the action's dims
         "sps": int(run.global_step / sum(run.seconds.values())),
         "learning_rate": lr,
         "ms_active": int(ms_active),
@@ -760,13 +766,14 @@ class Args:
     norm_adv: bool = True  # normalise advantages per minibatch
     clip_coef: float = 0.2  # PPO clip epsilon (Eq. 3.2, 4.4)
     clip_vloss: bool = True  # clip the value loss as CleanRL does
-    ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant here, the std being fixed)
+    ent_coef: float = 0.01  # entropy weight c2 (Eq. 3.4; a constant when the std is fixed)
     vf_coef: float = 0.5  # value loss weight c1 (Eq. 3.4), on 0.5 * MSE: an effective 0.25 (detail 2)
     max_grad_norm: float = 0.5  # gradient-norm clip of the agent and of MS
     target_kl: float | None = None  # stop the epochs early past this approximate KL; None: never
     norm_obs: bool = True  # normalise observations by running statistics kept inside the model
     norm_reward: bool = True  # scale rewards by the running std of the discounted return
-    # --- the fixed std of Table 1
+    # --- the std: Table 1's fixed schedule, or learned
+    std_mode: Literal["fixed", "learned"] = "fixed"  # learned: a state-independent log-std, as CleanRL's PPO
     std_preset: Literal["standard", "greedy"] = "standard"  # std schedule of Table 1
     std_init: float | None = None  # initial std; None: the preset's
     std_decay_rate: float | None = None  # std decrement per decay period; None: the preset's
@@ -817,6 +824,7 @@ def spaces_of(env_id):
     return obs.shape[0], act.shape[0], low, high
 
 
+STD_FLAGS = ("--std-preset", "--std-init", "--std-decay-rate", "--std-decay-freq", "--std-min")  # Table 1's
 # Each float flag must be finite; these flags must also lie in their interval, "[" and "]" closed ends
 POSITIVE_FLAGS = (
     "total_timesteps num_envs num_steps num_minibatches update_epochs ms_dataset_size torch_threads "
@@ -831,7 +839,7 @@ INTERVALS = {
 }
 
 
-def check_args(args):
+def check_args(args, argv=()):  # argv: the command line, where a flag counts as given
     for f in fields(args):
         value = getattr(args, f.name)
         flag = "--" + f.name.replace("_", "-")
@@ -845,6 +853,8 @@ def check_args(args):
         below_high = value <= high if interval[-1] == "]" else value < high
         if not (above_low and below_high):
             raise UsageError(f"{flag} must lie in {interval}, got {value}")
+    if args.std_mode == "learned" and (given := {a.split("=")[0] for a in argv} & set(STD_FLAGS)):
+        raise UsageError(f"{' '.join(sorted(given))} set Table 1's fixed std: drop with --std-mode learned")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
     if std_min <= 0 or std_init < std_min or decay_rate < 0 or decay_freq <= 0:
         raise UsageError("the std schedule needs std_init >= std_min > 0, decay_rate >= 0, decay_freq > 0")
@@ -937,7 +947,8 @@ def load_agent(path):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
         low, high = (None if ckpt.get(k) is None else np.array(ckpt[k]) for k in ("low", "high"))
-        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high)
+        learned = ckpt["args"].get("std_mode", "fixed") == "learned"  # an agent.pt older than the mode: fixed
+        agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high, learned)
         agent.load_state_dict(ckpt["agent"])
     except Exception as e:  # torch's own message runs to hundreds of characters: its type says enough
         raise UsageError(f"cannot load {path!r}: not an agent.pt of ppo_ms.py ({type(e).__name__})") from None
@@ -1058,9 +1069,10 @@ class CompiledStep:
             torch._dynamo.mark_dynamic(dataset_tensor, 0)
         idx = torch.arange(batch_size // args.num_minibatches)
         ms_batch = (ms_states, ms_actions, idx.clone())  # a clone: dynamo would guard on one idx twice
+        std = 0.5 if agent.actor_logstd is None else agent.actor_logstd.detach().exp()  # a rollout's std
         try:  # without MS (PPO, or Dataset_MS still empty), then with it
             for warm_ms in (None, ms) if ms else (None,):
-                self.compiled_step(agent, warm_ms, optimizer, None, b, idx, ms_batch, 0.5, args)
+                self.compiled_step(agent, warm_ms, optimizer, None, b, idx, ms_batch, std, args)
         except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
             reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
             raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
@@ -1085,7 +1097,7 @@ class CompiledStep:
                 optimizer.state[param].update(step=torch.zeros(()), exp_avg=zeros, exp_avg_sq=zeros.clone())
         states = {name: optimizer.state[param] for name, param in self.params.items()}
         lr = torch.tensor(optimizer.param_groups[0]["lr"], dtype=torch.float64)  # tensors: no recompile
-        numbers = (torch.tensor(std), lr, *optimizer.defaults["betas"], optimizer.defaults["eps"])
+        numbers = (torch.as_tensor(std), lr, *optimizer.defaults["betas"], optimizer.defaults["eps"])
         parts = self.compiled(self.nets, self.params, states, b, idx, ms_batch, numbers, args)
         self.calls += 1
         return parts
@@ -1213,17 +1225,21 @@ def train(args):
     stamps = {**code_version(), "machine": machine()}  # once: every summary.json names code and machine
     resume_step = resumed_step  # the step resume.pt holds (None: no resume.pt yet)
 
+    last_std = std_schedule(run.global_step, *std_params(args))  # the last rollout's (learned: its mean)
+    if args.std_mode == "learned":
+        last_std = float(learner.agent.actor_logstd.detach().exp().mean())
+
     def save_summary(interrupted):  # summary.json describes the folder: its last complete iteration
         wall_s = time.time() - start_time
         summary = make_summary(args, run, run_name, learner.ms_dataset, wall_s, interrupted, stamps)
         summary["resume_step"] = resume_step
+        summary["final_std"] = last_std
         summary["compiled_steps"] = learner.step_fn.calls if args.compile else None  # this process's
         save_json(summary, os.path.join(run_dir, "summary.json"))
         return summary
 
     summary = save_summary(interrupted=True)  # not finished: what a stop now leaves
     bar = progress_bar(num_iterations * batch_size, run.global_step, args.progress)
-    last_std = std_schedule(run.global_step, *std_params(args))
     interrupted = False
     stop = []  # Ctrl-C or SIGTERM: stop once this iteration is done and saved; a second Ctrl-C stops now,
     writing_records = False  # but not while an iteration's records are written: there it counts as a first
@@ -1286,7 +1302,8 @@ def progress_bar(total_steps, done_steps, show):
 
 def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted, stamps):
     """summary.json: the run's settings, its training returns, what MS did (Table 4), its timings."""
-    copied = "env_id exp_name seed total_timesteps std_preset ms_p behavior_logprob ms_threshold_mode"
+    copied = "env_id exp_name seed total_timesteps std_mode std_preset ent_coef ms_p behavior_logprob"
+    copied += " ms_threshold_mode"
     summary = {k: getattr(args, k) for k in copied.split()}
     summary.update(ms_enabled=args.ms, run_name=run_name, global_step=run.global_step)
     summary.update(ms_active_from_step=run.ms_active_from, ms_threshold=run.threshold)
@@ -1308,14 +1325,16 @@ def make_summary(args, run, run_name, ms_dataset, wall_s, interrupted, stamps):
 def describe_start(args, num_iterations, batch_size, source, resumed_step=None, warmup_s=None):
     """The console's first lines: the budget as Alg. 1 spends it, the std schedule, threshold_MS's source."""
     init, rate, freq, floor = std_params(args)
+    std = f"std (Table 1, {args.std_preset}): {init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}"
+    if args.std_mode == "learned":
+        std = f"std: learned (a log-std per action dim, from 0), entropy weight {args.ent_coef:g}"
     steps = num_iterations * batch_size
     unspent = args.total_timesteps - steps  # Alg. 1 spends the budget in whole rollouts
     dropped = f" ({unspent:,} dropped: whole rollouts)" if unspent else ""
     return (
         f"{args.env_id}, {'PPO_MS' if args.ms else 'PPO'}, seed {args.seed}: "
         f"{num_iterations} iterations x {batch_size} steps = {steps:,} env steps{dropped}\n"
-        f"std (Table 1, {args.std_preset}): {init:g}, minus {rate:g} every {freq:,} steps, floor {floor:g}\n"
-        f"MS threshold: {source}"
+        f"{std}\nMS threshold: {source}"
         + ("" if warmup_s is None else f"\nupdate: compiled by torch.compile, warm-up {warmup_s:.1f} s")
         + ("" if resumed_step is None else f"\nresumed from step {resumed_step:,}")
     )
@@ -1377,12 +1396,13 @@ def main(argv=None):
         args = parse_args(argv)
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen MuJoCo rendering on machines with no screen
-        check_args(args)
+        argv = sys.argv[1:] if argv is None else argv
+        check_args(args, argv)
         if args.eval_only:
             evaluate_checkpoint(args)
         else:
             if args.resume:
-                args = resume_args(args, sys.argv[1:] if argv is None else argv)
+                args = resume_args(args, argv)
             args.env_id = args.env_id or "Hopper-v4"
             if train(args)["interrupted"]:
                 sys.exit(130)  # as a shell reports Ctrl-C; the run's files are saved

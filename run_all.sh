@@ -28,6 +28,8 @@ SEED_LIST=${SEED_LIST:-$(seq 1 "$SEEDS")}
 TOTAL_TIMESTEPS=${TOTAL_TIMESTEPS:-5000000}
 JOBS=${JOBS:-$(nproc)}
 PRESETS=${PRESETS:-standard}
+# learned: --std-mode learned (a learned log-std, no preset), its runs named <env>__<method>__learned__s<seed>
+STD_MODE=${STD_MODE:-fixed}
 SWEEP=${SWEEP:-0}                    # 1: the factor sweep of Fig. 3 on SWEEP_ENVS
 SWEEP_ENVS=${SWEEP_ENVS:-Hopper-v4}
 # the sweep's factors, Fig. 3's [0, 1) in steps of 0.05 unless given (the ppo_ms runs are factor 0.8)
@@ -56,8 +58,13 @@ case "$THRESHOLD_FROM" in
   seed | all) ;;
   *) echo "error: THRESHOLD_FROM must be seed or all, not '$THRESHOLD_FROM'" >&2; exit 2 ;;
 esac
+case "$STD_MODE" in
+  fixed) ;;
+  learned) PRESETS=learned ;;  # the learned runs' "preset", in their names and report.py's groups
+  *) echo "error: STD_MODE must be fixed or learned, not '$STD_MODE'" >&2; exit 2 ;;
+esac
 
-echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS'" \
+echo "run_all.sh: ENVS='$ENVS' SEEDS=$SEEDS TOTAL_TIMESTEPS=$TOTAL_TIMESTEPS JOBS=$JOBS PRESETS='$PRESETS' STD_MODE=$STD_MODE" \
      "SWEEP=$SWEEP QUESTIONS=$QUESTIONS THRESHOLD_FROM=$THRESHOLD_FROM DYNAMIC_SEEDS=$DYNAMIC_SEEDS" \
      "EVAL_EPISODES=$EVAL_EPISODES OUT=$OUT RESULTS=$RESULTS RECORDS='$RECORDS' RECORD_AGENT=$RECORD_AGENT" \
      "EVAL_BEST=$EVAL_BEST EVAL_CLEAN=$EVAL_CLEAN SEED_LIST='$(echo $SEED_LIST)' FACTORS='$FACTORS' TUNED_FROM='$TUNED_FROM'" \
@@ -82,7 +89,8 @@ finished() { [ -f "$OUT/$1/summary.json" ] && { [ "$EVAL_EPISODES" = 0 ] || [ -f
 job() {
   local env=$1 preset=$2 seed=$3 method=$4 base=$5; shift 5
   local name="${env}__${method}__${preset}__s${seed}" threshold="" run line
-  run="$PY ppo_ms.py --env-id $env --seed $seed --total-timesteps $TOTAL_TIMESTEPS --std-preset $preset"
+  run="$PY ppo_ms.py --env-id $env --seed $seed --total-timesteps $TOTAL_TIMESTEPS"
+  if [ "$preset" = learned ]; then run+=" --std-mode learned"; else run+=" --std-preset $preset"; fi
   run+=" --exp-name $method --run-name $name --output-dir $OUT --eval-episodes $EVAL_EPISODES --no-progress"
   run+=" $EXTRA $*"
   if [ "$EVAL_BEST" = 1 ]; then run+=" --save-best"; fi

@@ -109,10 +109,13 @@ def run_cli(*flags, timeout=300):
 
 
 # ----------------------------------------------------------------------------- 1. p = 1 is PPO
-@pytest.mark.parametrize("mode", ["mixture", "selected"])
-def test_p_one_is_ppo_bit_for_bit(tmp_path, mode):
-    ppo = ppo_ms.train(tiny_args(tmp_path / "ppo", ms=False))
-    ms = ppo_ms.train(tiny_args(tmp_path / "ms", ms=True, ms_p=1.0, ms_threshold=-1e9, behavior_logprob=mode))
+@pytest.mark.parametrize(
+    "mode, std_mode", [("mixture", "fixed"), ("selected", "fixed"), ("mixture", "learned")]
+)
+def test_p_one_is_ppo_bit_for_bit(tmp_path, mode, std_mode):
+    ppo = ppo_ms.train(tiny_args(tmp_path / "ppo", ms=False, std_mode=std_mode))
+    flags = dict(ms_p=1.0, ms_threshold=-1e9, behavior_logprob=mode, std_mode=std_mode)
+    ms = ppo_ms.train(tiny_args(tmp_path / "ms", ms=True, **flags))
     assert ms["ms_active_from_step"] is not None and ms["ms_dataset_pairs"] > 0  # MS was on, and trained
     assert ms["ms_sample_fraction"] == 0.0
     a, b = load_ckpt(tmp_path / "ppo" / "run"), load_ckpt(tmp_path / "ms" / "run")
@@ -511,6 +514,9 @@ BAD_INPUT = [
     (["--gae-lambda", "nan"], "--gae-lambda"),
     (["--ms-p", "nan"], "--ms-p"),
     (["--std-decay-freq", "0"], "std schedule"),
+    (["--std-mode", "learned", "--std-preset", "greedy"], "--std-preset set Table 1's fixed std"),
+    (["--std-mode", "learned", "--std-min=0.2", "--std-init", "0.5"], "--std-init --std-min set Table 1's"),
+    (["--std-mode", "wide"], "--std-mode"),
     (["--gamma", "1.5"], "--gamma"),
     (["--no-ms", "--output-dir", "/proc/no/such/dir"], "--output-dir"),
     (["--eval-only"], "--checkpoint"),
@@ -1812,8 +1818,10 @@ def interrupted_run(tmp_path, monkeypatch, iterations=3, **kw):
     return args, summary, saved
 
 
-def test_the_resume_file_holds_the_learner_bit_for_bit(tmp_path, monkeypatch):
-    args, summary, saved = interrupted_run(tmp_path, monkeypatch)
+@pytest.mark.parametrize("std_mode", ["fixed", "learned"])
+def test_the_resume_file_holds_the_learner_bit_for_bit(tmp_path, monkeypatch, std_mode):
+    """...its learned log-std and the log-std's Adam moments too (--std-mode learned)."""
+    args, summary, saved = interrupted_run(tmp_path, monkeypatch, std_mode=std_mode)
     assert summary["interrupted"] and summary["ms_active_from_step"] == 128 and summary["global_step"] == 384
     assert len(saved) == 2  # after iteration 2 (--save-every 2) and after iteration 3 (the stop)
     state = torch.load(tmp_path / "run" / "resume.pt", weights_only=False)
@@ -1827,6 +1835,14 @@ def test_the_resume_file_holds_the_learner_bit_for_bit(tmp_path, monkeypatch):
     fresh = ppo_ms.make_learner(args, 11, 3, None, None)
     fresh.load_state(state["learner"])
     assert equal_states(fresh.state(), learner_then)
+    log_std = state["learner"]["agent"].get("actor_logstd")
+    assert (log_std is not None) == (std_mode == "learned")
+    if log_std is not None:  # moved from 0, and Adam's moments of it came back (the agent's first parameter)
+        assert [name for name, _ in fresh.agent.named_parameters()][0] == "actor_logstd"
+        moments = state["learner"]["optimizer"]["state"][0]
+        assert log_std.abs().max() > 0 and moments["exp_avg"].shape == log_std.shape == (3,)
+        assert moments["exp_avg"].abs().max() > 0 and moments["step"] > 0
+        assert torch.equal(fresh.optimizer.state[fresh.agent.actor_logstd]["exp_avg"], moments["exp_avg"])
     assert not equal_states(saved[0][0], learner_then)  # the check tells two iterations apart
 
 
@@ -2049,15 +2065,19 @@ def learner_pair(agent, args):
     return learners, step, data
 
 
-def test_compiled_updates_match_eager_within_float32_rounding(learning_rollout):
+@pytest.mark.parametrize("std_mode", ["fixed", "learned"])
+def test_compiled_updates_match_eager_within_float32_rounding(learning_rollout, std_mode):
     """Two update()s from one state, at two learning rates and two stds, eager and compiled: every weight and
     exp_avg of agent and MS within 1e-6 of eager's, exp_avg_sq within 1e-6 of its own maximum, step equal;
-    every minibatch step ran compiled. An update moves a weight by about 1e-2."""
+    every minibatch step ran compiled. An update moves a weight by about 1e-2. A learned log-std (its
+    gradient, its net's clip, its moments) is held to the same."""
     agent, r, args = learning_rollout
+    args = dataclasses.replace(args, std_mode=std_mode)
     (eager, compiled), step, data = learner_pair(agent, args)
     for learner in (eager, compiled):
-        learner.agent.load_state_dict(agent.state_dict())
+        learner.agent.load_state_dict(agent.state_dict(), strict=std_mode == "fixed")  # a learned one: from 0
     for lr, std in ((3e-4, 0.5), (1e-4, 0.3)):
+        std = std if std_mode == "fixed" else torch.full((agent.act_dim,), std)  # a rollout's, per dim
         b = prepare_batch(agent, None, r, std, args)
         for learner, step_fn in ((eager, ppo_ms.minibatch_step), (compiled, step)):
             learner.optimizer.param_groups[0]["lr"] = lr
@@ -2068,7 +2088,8 @@ def test_compiled_updates_match_eager_within_float32_rounding(learning_rollout):
             assert stats["ms_trained"]
     assert step.calls == 2 * args.update_epochs * args.num_minibatches
     params = [[*learner.agent.parameters(), *learner.ms.parameters()] for learner in (eager, compiled)]
-    moved = max((p - q).abs().max().item() for p, q in zip(params[0], agent.parameters()))
+    start = dict(agent.named_parameters())
+    moved = max((p - start[n]).abs().max().item() for n, p in eager.agent.named_parameters() if n in start)
     assert moved > 1e-3, moved
     for p, q in zip(*params):
         a, c = eager.optimizer.state[p], compiled.optimizer.state[q]
@@ -2194,14 +2215,108 @@ def test_compile_without_a_cxx_compiler_is_one_error_line_and_leaves_no_folder(t
     assert not (tmp_path / "runs").exists()
 
 
+# ----------------------------------------------------------------------------- --std-mode learned
+def learned_agent(agent, log_std):
+    """A copy of `agent` with a learned log-std (CleanRL's PPO), set to `log_std` per action dim."""
+    learned = Agent(agent.obs_dim, agent.act_dim, True, agent.low, agent.high, learned_std=True)
+    learned.load_state_dict(
+        {**agent.state_dict(), "actor_logstd": torch.tensor(log_std, dtype=torch.float32)}
+    )
+    return learned
+
+
+def test_a_learned_std_draws_for_both_policies_and_the_ratio_divides_by_the_rollouts_density():
+    """--std-mode learned: agent and MS draw with the agent's std at the rollout's start, one per action dim;
+    the ratio divides by the mixture's density at that std, so it is 1 where the two policies coincide (MS a
+    copy of the actor); after an update its numerator takes the std being trained, its denominator stays."""
+    envs, agent, _, run, args = phase_setup(std_mode="learned", ms_p=0.7)
+    agent = learned_agent(agent, [math.log(0.3), math.log(0.5), math.log(0.7)])
+    std, ms = agent.actor_logstd.detach().exp(), copy.deepcopy(agent.actor_mean)
+    r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(1))
+    assert (~r.use_agent).sum() > 50  # MS drew too
+    with torch.no_grad():
+        mean = agent.mean_action(torch.from_numpy(r.obs.reshape(-1, agent.obs_dim))).double().numpy()
+    actions = r.actions.reshape(-1, agent.act_dim).astype(np.float64)
+    np.testing.assert_allclose(((actions - mean) / std.numpy()).std(0), 1.0, atol=0.1)  # each dim its std
+    b = prepare_batch(agent, ms, r, std, args)
+    s = std.double().numpy()
+    expected = (-0.5 * ((actions - mean) / s) ** 2 - np.log(s * math.sqrt(2 * math.pi))).sum(-1)
+    np.testing.assert_allclose(b["behavior_lp"].numpy(), expected, rtol=1e-4, atol=1e-3)
+    everything = torch.arange(len(actions))
+    with torch.no_grad():
+        log_ratio = ppo_ms.minibatch_loss(agent, None, b, everything, None, None, None, std, args)[-1]
+    assert log_ratio.abs().max() < 1e-4
+    update(agent, None, torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5), b, None, std, args, None)
+    assert (agent.actor_logstd.detach().exp() - std).abs().min() > 1e-4  # the std being trained moved
+    with torch.no_grad():
+        log_ratio = ppo_ms.minibatch_loss(agent, None, b, everything, None, None, None, std, args)[-1]
+        now = gaussian_logprob(b["actions"], agent.actor_mean(b["nobs"]), agent.actor_logstd.exp())
+    torch.testing.assert_close(log_ratio, now - b["behavior_lp"], rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("advantages, ent_coef", [("rollout's", 0.0), ("zero", 0.0), ("zero", 0.01)])
+def test_an_update_moves_the_learned_std_by_the_surrogate_and_the_entropy(
+    learning_rollout, advantages, ent_coef
+):
+    """The log-std's gradient comes from the clipped surrogate (Eq. 4.4) and, with --ent-coef above 0, from
+    the entropy (Eq. 3.4), which raises every dim's; with zero advantages and no entropy weight it stays."""
+    agent, r, args = learning_rollout
+    args = dataclasses.replace(args, std_mode="learned", ent_coef=ent_coef)
+    agent = learned_agent(agent, [math.log(0.5)] * 3)  # the std the rollout drew with
+    std = agent.actor_logstd.detach().exp()
+    b = prepare_batch(agent, None, r, std, args)
+    if advantages == "zero":
+        b["advantages"] = torch.zeros_like(b["advantages"])
+    torch.manual_seed(0)
+    stats = update(
+        agent, None, torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5), b, None, std, args, None
+    )
+    moved = agent.actor_logstd.detach() - math.log(0.5)
+    if advantages != "zero":
+        assert moved.abs().min() > 1e-4, moved
+    elif ent_coef == 0:
+        assert torch.equal(moved, torch.zeros(3))
+    else:
+        assert moved.min() > 1e-3, moved  # about lr a step, 40 steps
+    assert stats["entropy"] == pytest.approx(3 * (0.5 + 0.5 * math.log(2 * math.pi) + math.log(0.5)))
+
+
+def test_a_learned_std_run_records_its_mode_and_std_and_its_agent_loads_acts_and_tests(
+    tmp_path, capsys, trained_run
+):
+    """A tiny PPO_MS run with a learned std: the start line says so; progress.csv's std is the mean over the
+    dims of the std that drew each rollout (1 at first), summary.json's final_std the last one; its agent.pt
+    holds the log-std, loads, acts with its mean and takes the noisy test. A fixed run's agent.pt has none."""
+    summary = ppo_ms.train(tiny_args(tmp_path, std_mode="learned", ent_coef=0.0, ms_threshold=-1e9))
+    assert "std: learned" in capsys.readouterr().out
+    assert summary["std_mode"] == "learned" and summary["ent_coef"] == 0.0 and summary["ms_active_from_step"]
+    rows = load_progress(tmp_path / "run")
+    assert float(rows[0]["std"]) == 1.0 and float(rows[-1]["std"]) != 1.0
+    assert summary["final_std"] == float(rows[-1]["std"]) and float(rows[0]["entropy"]) == pytest.approx(
+        3 * (0.5 + 0.5 * math.log(2 * math.pi))
+    )
+    log_std = load_ckpt(tmp_path / "run")["agent"]["actor_logstd"]
+    assert float(rows[-1]["std"]) != pytest.approx(float(log_std.exp().mean()))  # trained after its rollout
+    agent, _ = ppo_ms.load_agent(str(tmp_path / "run" / "agent.pt"))
+    assert torch.equal(agent.actor_logstd.detach(), log_std)
+    obs = np.random.default_rng(0).normal(size=(4, 11))
+    with torch.no_grad():
+        mean = agent.mean_action(torch.as_tensor(obs, dtype=torch.float32)).numpy().clip(-1, 1)
+    np.testing.assert_array_equal(agent.act(obs), ppo_ms.to_env_action(mean, agent.low, agent.high))
+    run = ["--eval-only", "--checkpoint", str(tmp_path / "run"), "--eval-episodes", "2"]
+    ppo_ms.main([*run, "--output-dir", str(tmp_path), "--run-name", "tested"])
+    assert json.loads((tmp_path / "tested" / "eval.json").read_text())["episodes"] == 2
+    assert "actor_logstd" not in load_ckpt(trained_run)["agent"]  # the fixed mode keeps its agent.pt's keys
+
+
 # ----------------------------------------------------------------------------- the file's shape
 def test_the_file_keeps_its_line_budget_with_the_method_first():
-    """ppo_ms.py, as `ruff format` writes it (CI checks that it is), is at most 1,398 lines; one divider
-    ends the method's part within the first 750, so that a student can stop reading there."""
+    """ppo_ms.py, as `ruff format` writes it (CI checks that it is), is at most 1,418 lines; one divider
+    ends the method's part within the first 770, so that a student can stop reading there."""
     with open(ppo_ms.__file__) as f:
         lines = f.read().splitlines()
     dividers = [
         n for n, line in enumerate(lines, 1) if line.startswith("# ============ The method ends here")
     ]
-    assert len(lines) <= 1398, f"{len(lines)} lines"
-    assert len(dividers) == 1 and dividers[0] <= 750, dividers
+    assert len(lines) <= 1418, f"{len(lines)} lines"
+    assert len(dividers) == 1 and dividers[0] <= 770, dividers

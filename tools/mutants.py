@@ -191,6 +191,48 @@ MUTANTS = {
             "norms",
         ),
         ("norm_adv ignored", "if args.norm_adv:", "if False:"),
+        # --std-mode learned
+        (
+            "learned std: the entropy's sign flipped",
+            LOSS,
+            "loss = pg_loss + args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss",
+        ),
+        (
+            "learned std: a denominator at the std being trained, not the rollout's",
+            'new_logprob, b["behavior_lp"][idx], mb_advantages, args.clip_coef',
+            'new_logprob, gaussian_logprob(b["actions"][idx], b["behavior_mean"][idx], std), mb_advantages,'
+            " args.clip_coef",
+        ),
+        (
+            "learned std: the ratio's numerator at the rollout's std, not the one being trained",
+            "std = std if agent.actor_logstd is None else agent.actor_logstd.exp()",
+            "std = std",
+        ),
+        (
+            "learned std: the log-std left out of Adam and agent.pt (not a parameter)",
+            "self.actor_logstd = nn.Parameter(torch.zeros(act_dim)) if learned_std else None",
+            "self.actor_logstd = torch.zeros(act_dim, requires_grad=True) if learned_std else None",
+        ),
+        (
+            "learned std: the rollout drawn with std 1",
+            "draw_std = std.numpy() if torch.is_tensor(std) else std",
+            "draw_std = 1.0 if torch.is_tensor(std) else std",
+        ),
+        (
+            "learned std: every rollout with the first std, not the agent's now",
+            "else agent.actor_logstd.detach().exp()\n",
+            "else torch.ones(agent.act_dim)\n",
+        ),
+        (
+            "learned std: Table 1's flags accepted beside it",
+            'if args.std_mode == "learned" and (given :=',
+            "if False and (given :=",
+        ),
+        (
+            "a learned agent.pt loaded as a fixed one",
+            'learned = ckpt["args"].get("std_mode", "fixed") == "learned"',
+            "learned = False",
+        ),
         # exact values
         ("rewards left unscaled", SCALED, "return rewards.clip(-10.0, 10.0)"),
         ("scaled rewards not clipped", SCALED, "return rewards / math.sqrt(self.var + 1e-8)"),
@@ -227,8 +269,8 @@ MUTANTS = {
         # round trips
         (
             "load_agent ignores norm_obs",
-            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high)',
-            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], True, low, high)',
+            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], ckpt["args"]["norm_obs"], low, high, learned)',
+            'agent = Agent(ckpt["obs_dim"], ckpt["act_dim"], True, low, high, learned)',
         ),
         (
             "load_agent drops the action bounds",
@@ -434,8 +476,8 @@ MUTANTS = {
         ),
         (
             "compiled: the std of the warm-up, not the rollout's",
-            "numbers = (torch.tensor(std), lr,",
-            "numbers = (torch.tensor(0.5), lr,",
+            "numbers = (torch.as_tensor(std), lr,",
+            "numbers = (torch.as_tensor(0.5), lr,",
         ),
         (
             "compiled: the update silently eager",

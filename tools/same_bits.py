@@ -45,6 +45,10 @@ NOT_COMPARED = {
     # --compile's record: each process's mode, and how many minibatch steps ran compiled (null when eager)
     "compiled_by_process",
     "compiled_steps",
+    # the std's mode and the entropy weight, copied from the flags (new with --std-mode), and the last std
+    "std_mode",
+    "ent_coef",
+    "final_std",
 }
 
 

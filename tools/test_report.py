@@ -85,6 +85,19 @@ def test_run_all_threshold_from_seed_or_all_and_dynamic_seeds(tmp_path):
     assert run_all(tmp_path, DRY_RUN="1", THRESHOLD_FROM="some").returncode == 2
 
 
+def test_run_all_std_mode_learned_names_its_runs_and_passes_no_preset(tmp_path):
+    """STD_MODE=learned: each run gets --std-mode learned and no --std-preset, its folder
+    <env>__<method>__learned__s<seed>, and PPO_MS's threshold reads the learned PPO runs."""
+    r = run_all(tmp_path, DRY_RUN="1", SEEDS="2", ENVS="Hopper-v4", STD_MODE="learned")
+    assert r.returncode == 0, r.stderr
+    runs = [c for c in r.stdout.splitlines() if "--exp-name" in c]
+    names = sorted(re.search(r"--run-name (\S+)", c).group(1) for c in runs)
+    assert names == [f"Hopper-v4__{m}__learned__s{s}" for m in ("ppo", "ppo_ms") for s in (1, 2)]
+    assert all("--std-mode learned" in c and "--std-preset" not in c for c in runs)
+    assert all("--preset learned --exp-name ppo" in c for c in runs if "best-return" in c)
+    assert run_all(tmp_path, DRY_RUN="1", STD_MODE="wide").returncode == 2
+
+
 FAKE_PY = '''#!{python}
 """Stands in for python: ppo_ms.py writes a fake finished run (or fails for the names in FAIL);
 report.py runs as it is, its report without figures."""

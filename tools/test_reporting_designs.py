@@ -392,14 +392,36 @@ def declared_sections(text):
     return "\n".join(out)
 
 
-def test_the_heldout_page_keeps_its_declared_sections_as_committed_before_the_runs():
-    """Results are added to results/heldout/README.md, never into its design or its declared tests: both
+@pytest.mark.parametrize("study", ["heldout", "learned_std"])
+def test_a_declared_page_keeps_its_declared_sections_as_committed_before_the_runs(study):
+    """Results are added to results/<study>/README.md, never into its design or its declared tests: both
     sections equal the ones of the commit that declared them."""
     git = git_or_skip("the declaring commit")
-    declared = git_log(git, "--diff-filter=A", "--", "results/heldout/README.md")[-1]
-    show = [git, "-C", ROOT, "show", f"{declared}:results/heldout/README.md"]
+    declared = git_log(git, "--diff-filter=A", "--", f"results/{study}/README.md")[-1]
+    show = [git, "-C", ROOT, "show", f"{declared}:results/{study}/README.md"]
     then = declared_sections(subprocess.run(show, capture_output=True, text=True, check=True).stdout)
-    with open(os.path.join(ROOT, "results", "heldout", "README.md")) as f:
+    with open(os.path.join(ROOT, "results", study, "README.md")) as f:
         now = declared_sections(f.read())
     assert "sign-flip" in then and "Three primary tests" in then
     assert now == then
+
+
+def test_the_learned_std_declaration_precedes_every_record_and_carries_none():
+    """As the held-out study's: the commit that added results/learned_std/README.md adds no record, and each
+    record (none, while the grid has not started) comes in a later commit and trained from that one."""
+    git = git_or_skip("the order of commits")
+    declared = git_log(git, "--diff-filter=A", "--", "results/learned_std/README.md")
+    assert len(declared) == 1
+    added = subprocess.run(
+        [git, "-C", ROOT, "show", "--name-only", "--format=", declared[0]], capture_output=True, text=True
+    ).stdout.split()
+    assert "results/learned_std/README.md" in added
+    assert not [p for p in added if p.startswith("results/learned_std/runs/")]
+    for commit in git_log(git, "--", "results/learned_std/runs"):
+        ancestor = [git, "-C", ROOT, "merge-base", "--is-ancestor", declared[0], commit]
+        assert subprocess.run(ancestor).returncode == 0 and commit != declared[0], commit
+    runs = os.path.join(ROOT, "results", "learned_std", "runs")
+    names = sorted(os.listdir(runs)) if os.path.isdir(runs) else []
+    trained_from = {read_json(runs, n, "summary.json")["git_commit"] for n in names}
+    assert trained_from <= {declared[0]}, trained_from
+    assert all(read_json(runs, n, "summary.json")["std_mode"] == "learned" for n in names)

@@ -31,6 +31,22 @@ def test_auc_is_the_mean_training_return_over_every_iteration_that_has_one(tmp_p
     assert auc[6] == "20.0" and auc[7] == "n/a"  # no paper value for the AUC
 
 
+def test_a_learned_std_run_is_grouped_under_learned_whatever_its_std_preset_flag(tmp_path):
+    """--std-mode learned ignores --std-preset (summary.json still copies the flag's default): report.py puts
+    such a run in a preset group of its own, "learned", as run_all.sh names its folder."""
+    write_fake_run(
+        tmp_path / "runs", "Hopper-v4", "ppo", 1, 5.0, [1.0], [5.0], preset="learned", std_mode="learned"
+    )
+    (tmp_path / "runs" / "Hopper-v4__ppo__learned__s1" / "summary.json").write_text(
+        (tmp_path / "runs" / "Hopper-v4__ppo__learned__s1" / "summary.json")
+        .read_text()
+        .replace('"std_preset": "learned"', '"std_preset": "standard"')
+    )
+    write_fake_run(tmp_path / "runs", "Hopper-v4", "ppo", 2, 5.0, [1.0], [5.0], std_mode="fixed")
+    runs, _ = load_runs(str(tmp_path / "runs"))
+    assert sorted((r["seed"], r["std_preset"]) for r in runs) == [(1, "learned"), (2, "standard")]
+
+
 def test_unfinished_runs_are_listed_not_dropped(tmp_path):
     runs = tmp_path / "runs"
     fake_group(runs, "Hopper-v4", "ppo", [1.0, 2.0, 3.0])

@@ -74,6 +74,10 @@ def load_runs(runs_dir):
             continue
         with open(os.path.join(folder, "summary.json")) as f:
             run.update(json.load(f))
+        if (
+            run.get("std_mode") == "learned"
+        ):  # a learned std's runs: a preset of their own, as run_all.sh names them
+            run["std_preset"] = "learned"
         if run.get("interrupted"):
             unfinished.append({**run, "reason": "interrupted"})
             continue
