@@ -359,26 +359,31 @@ def git_log(git, *args):
     return out.stdout.split()
 
 
-def test_the_heldout_declaration_precedes_every_record_and_carries_none():
-    """The commit that added results/heldout/README.md adds no record; every record's commit comes after
-    it, and every record trained from it (the grid's pinned worktree)."""
-    git = git_or_skip("the order of commits")
-    declared = git_log(git, "--diff-filter=A", "--", "results/heldout/README.md")
+def declaring_commit(git, study):
+    """The one commit that added results/<study>/README.md, which adds no record of the study; every commit
+    that touched its records comes after it."""
+    declared = git_log(git, "--diff-filter=A", "--", f"results/{study}/README.md")
     assert len(declared) == 1
     added = subprocess.run(
         [git, "-C", ROOT, "show", "--name-only", "--format=", declared[0]], capture_output=True, text=True
     ).stdout.split()
-    assert "results/heldout/README.md" in added
-    assert not [p for p in added if p.startswith("results/heldout/runs/")]
-    record_commits = git_log(git, "--", "results/heldout/runs")
-    assert record_commits
-    for commit in record_commits:
+    assert f"results/{study}/README.md" in added
+    assert not [p for p in added if p.startswith(f"results/{study}/runs/")]
+    for commit in git_log(git, "--", f"results/{study}/runs"):
         ancestor = [git, "-C", ROOT, "merge-base", "--is-ancestor", declared[0], commit]
         assert subprocess.run(ancestor).returncode == 0 and commit != declared[0], commit
+    return declared[0]
+
+
+def test_the_heldout_declaration_precedes_every_record_and_carries_none():
+    """The commit that added results/heldout/README.md adds no record; every record's commit comes after
+    it, and every record trained from it (the grid's pinned worktree)."""
+    declared = declaring_commit(git_or_skip("the order of commits"), "heldout")
+    assert git_log(git_or_skip("the records' commits"), "--", "results/heldout/runs")
     trained_from = {
         read_json(HELDOUT_RUNS, n, "summary.json")["git_commit"] for n in os.listdir(HELDOUT_RUNS)
     }
-    assert trained_from == {declared[0]}, trained_from
+    assert trained_from == {declared}, trained_from
 
 
 def declared_sections(text):
@@ -408,20 +413,10 @@ def test_a_declared_page_keeps_its_declared_sections_as_committed_before_the_run
 
 def test_the_learned_std_declaration_precedes_every_record_and_carries_none():
     """As the held-out study's: the commit that added results/learned_std/README.md adds no record, and each
-    record (none, while the grid has not started) comes in a later commit and trained from that one."""
-    git = git_or_skip("the order of commits")
-    declared = git_log(git, "--diff-filter=A", "--", "results/learned_std/README.md")
-    assert len(declared) == 1
-    added = subprocess.run(
-        [git, "-C", ROOT, "show", "--name-only", "--format=", declared[0]], capture_output=True, text=True
-    ).stdout.split()
-    assert "results/learned_std/README.md" in added
-    assert not [p for p in added if p.startswith("results/learned_std/runs/")]
-    for commit in git_log(git, "--", "results/learned_std/runs"):
-        ancestor = [git, "-C", ROOT, "merge-base", "--is-ancestor", declared[0], commit]
-        assert subprocess.run(ancestor).returncode == 0 and commit != declared[0], commit
+    record (none, before the grid started) comes in a later commit and trained from that one."""
+    declared = declaring_commit(git_or_skip("the order of commits"), "learned_std")
     runs = os.path.join(ROOT, "results", "learned_std", "runs")
     names = sorted(os.listdir(runs)) if os.path.isdir(runs) else []
     trained_from = {read_json(runs, n, "summary.json")["git_commit"] for n in names}
-    assert trained_from <= {declared[0]}, trained_from
+    assert trained_from <= {declared}, trained_from
     assert all(read_json(runs, n, "summary.json")["std_mode"] == "learned" for n in names)
