@@ -6,6 +6,7 @@ import glob
 import json
 import os
 import sys
+import warnings
 
 from .designs import DESIGNS
 from .front import summary_lines
@@ -115,6 +116,9 @@ def act_check_command(argv):
     parser.add_argument("--seed", type=int, default=12345)
     a = parser.parse_args(argv[1:])
     import ppo_ms
+
+    # MuJoCo's warnings as Python warnings, as ppo_ms.main routes them (no MUJOCO_LOG.TXT left behind)
+    ppo_ms.mujoco.set_mju_user_warning(lambda m: warnings.warn(f"MuJoCo: {m}", RuntimeWarning, stacklevel=1))
 
     paths = sorted(glob.glob(os.path.join(a.runs, "*", "agent.pt")))
     if not paths:
