@@ -72,7 +72,7 @@ def threshold_ms(best_return, factor):
 
 
 def log_of(std):
-    """log(std) of a number, or of a tensor (the compiled update's std)."""
+    """log(std) of a number, or of a tensor (a learned std, or the compiled update's)."""
     return torch.log(std) if torch.is_tensor(std) else math.log(std)
 
 
@@ -485,7 +485,7 @@ def prepare_batch(agent, ms, rollout, std, args):
 def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
     """Eq. 3.4 with the ratio of Eq. 4.3-4.4 on minibatch `idx` of the batch, plus Eq. 4.1's MS loss on
     pairs `ms_idx` of Dataset_MS (ms None: no MS update). Returns (loss, pg_loss, v_loss, ms_loss, log_ratio).
-    std: a number (a tensor under --compile, so that its decay does not recompile)."""
+    std: the rollout's (a tensor under --compile or when learned; the learned one is replaced below)."""
     nobs = b["nobs"][idx]
     new_mean = agent.actor_mean(nobs)
     new_value = agent.critic(nobs).view(-1)
