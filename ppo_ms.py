@@ -67,32 +67,30 @@ def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
 
 
 def threshold_ms(best_return, factor):
-    """Eq. 5.1: factor * best for best >= 0; never above best when best < 0."""
+    """Eq. 5.1: factor * best for best >= 0; never above best when best < 0. Where best_return comes from
+    (--ppo-best-return, the built-in table, this run's best in dynamic mode): fixed_threshold, run section."""
     return best_return - (1.0 - factor) * abs(best_return)
 
 
-def log_of(std):
-    """log(std) of a number, or of a tensor (a learned std, or the compiled update's)."""
-    return torch.log(std) if torch.is_tensor(std) else math.log(std)
-
-
-def gaussian_logprob(action, mean, std):
+# std and log_std: a number (Table 1's std and math.log of it) or a tensor of one per action dim (a learned
+# std: the log-std parameter and its exp); both are given, so that no log is taken of an exp
+def gaussian_logprob(action, mean, std, log_std):
     """log N(action; mean, std^2 I), summed over action dims."""
     z = (action - mean) / std
-    return (-0.5 * z * z - log_of(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
-def entropy_of(std, act_dim):
+def entropy_of(log_std, act_dim):
     """Eq. 3.4's entropy S of N(mean, std^2 I) over the action's dims: constant for a fixed std (detail 1)."""
-    per_dim = 0.5 + 0.5 * math.log(2 * math.pi) + log_of(std)
-    return per_dim.sum() if torch.is_tensor(std) and std.dim() else act_dim * per_dim
+    per_dim = 0.5 + 0.5 * math.log(2 * math.pi) + log_std
+    return per_dim.sum() if torch.is_tensor(per_dim) else act_dim * per_dim
 
 
-def behavior_logprob(action, agent_mean, ms_mean, std, p, use_agent, mode):
+def behavior_logprob(action, agent_mean, ms_mean, std, log_std, p, use_agent, mode):
     """Eq. 4.2-4.3, the behaviour policy's log-density: mixture, log(p N(a; mu_agent) + (1 - p)
     N(a; mu_ms)); selected, the log-density of the policy that drew the action."""
-    agent_lp = gaussian_logprob(action, agent_mean, std)
-    ms_lp = gaussian_logprob(action, ms_mean, std)
+    agent_lp = gaussian_logprob(action, agent_mean, std, log_std)
+    ms_lp = gaussian_logprob(action, ms_mean, std, log_std)
     if mode == "selected":
         return torch.where(use_agent, agent_lp, ms_lp)
     # log(p e^agent_lp + (1 - p) e^ms_lp) as a logsumexp of the two logs: the densities themselves underflow.
@@ -128,9 +126,10 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
     return 0.5 * loss.mean()
 
 
-def penalty(actor_mean, actions, behavior_mean):
-    """Eq. 4.5's L^E (behaviour actions against the actor's means) and its std-free part (detail 11)."""
-    return ((actor_mean - actions) ** 2).mean(), ((actor_mean - behavior_mean) ** 2).mean()
+def penalty(actor_mean, actions):
+    """Eq. 4.5's L^E: the actor's means against the behaviour actions (against the behaviour policy's
+    means: its std-free part, detail 11)."""
+    return ((actor_mean - actions) ** 2).mean()
 
 
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
@@ -149,7 +148,8 @@ def perturb_state(state, rng, noise):
     """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
     if noise == "none":
         return state
-    # Both are drawn, whichever is kept: each step draws the same numbers, whatever it picks
+    # Both noises are drawn for every row, the unused one dropped: the generator then advances alike whatever
+    # `mixed` picks, so the add, mul and mixed tests of one seed take the same numbers
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
     if noise == "mixed":
@@ -269,7 +269,7 @@ class MSDataset:
         """Alg. 1: the episode of env `env_index` ended; keep it if its return reaches the threshold."""
         states, actions = self.current[env_index]
         self.current[env_index] = ([], [])
-        if episode_return < threshold or len(states) > self.max_pairs:
+        if episode_return < threshold or len(states) > self.max_pairs:  # longer than the bound: never stored
             return
         self.episodes.append((episode_return, np.array(states, np.float32), np.array(actions, np.float32)))
         self.num_pairs += len(states)
@@ -419,7 +419,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
             if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
                 r.truncated_final[(step, i)] = final_obs[i]
             run.returns.append(run.ep_return[i])
-            if writer:
+            if writer:  # at env i's own step: the envs of a step are stepped one after the other
                 writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
                 writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
             if ms_dataset is not None:
@@ -436,8 +436,9 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
 
 
 @torch.no_grad()
-def prepare_batch(agent, ms, rollout, std, args):
-    """The rollout as flat tensors with values, GAE and the behaviour policy, in one batched pass."""
+def prepare_batch(agent, ms, rollout, std, log_std, args):
+    """The rollout as flat tensors with values, GAE and the behaviour policy, in one batched pass; std and
+    log_std: the rollout's."""
     T, N = rollout.rewards.shape
 
     def flat_tensor(x, *shape):
@@ -451,6 +452,8 @@ def prepare_batch(agent, ms, rollout, std, args):
         "obs": flat_tensor(rollout.obs, T * N, -1),
         "actions": flat_tensor(rollout.actions, T * N, -1),
         "ms_drawn": torch.from_numpy(~rollout.use_agent.reshape(T * N)),
+        "std": std,  # Fig. 2: the std that drew the rollout, the behaviour policy's
+        "log_std": log_std,
     }
     b["nobs"] = agent.obs_norm(b["obs"])  # the normaliser stays frozen through the update
     agent_mean = agent.actor_mean(b["nobs"])
@@ -471,26 +474,27 @@ def prepare_batch(agent, ms, rollout, std, args):
     b["values"] = flat_tensor(values, -1)
     # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
     if ms is None:
-        b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std)
+        b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std, log_std)
         b["behavior_mean"] = agent_mean
     else:
         ms_mean = ms(b["nobs"])
         b["behavior_lp"] = behavior_logprob(
-            b["actions"], agent_mean, ms_mean, std, args.ms_p, ~b["ms_drawn"], args.behavior_logprob
+            b["actions"], agent_mean, ms_mean, std, log_std, args.ms_p, ~b["ms_drawn"], args.behavior_logprob
         )
         b["behavior_mean"] = torch.where(b["ms_drawn"][:, None], ms_mean, agent_mean)
     return b
 
 
-def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
-    """Eq. 3.4 with the ratio of Eq. 4.3-4.4 on minibatch `idx` of the batch, plus Eq. 4.1's MS loss on
-    pairs `ms_idx` of Dataset_MS (ms None: no MS update). Returns (loss, pg_loss, v_loss, ms_loss, log_ratio).
-    std: the rollout's (a tensor under --compile or when learned; the learned one is replaced below)."""
+def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, args):
+    """Eq. 3.4 with the ratio of Eq. 4.3-4.4 on minibatch `idx` of the batch, plus Eq. 4.1's MS loss on pairs
+    `ms_idx` of Dataset_MS (ms None: no MS update). Returns (loss, pg_loss, v_loss, ms_loss, log_ratio)."""
     nobs = b["nobs"][idx]
     new_mean = agent.actor_mean(nobs)
     new_value = agent.critic(nobs).view(-1)
-    std = std if agent.actor_logstd is None else agent.actor_logstd.exp()  # learned: the std being trained
-    new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std)
+    std, log_std = b["std"], b["log_std"]  # the ratio's numerator: the rollout's fixed std,
+    if agent.actor_logstd is not None:  # or, learned, the one being trained (the denominator: the rollout's)
+        std, log_std = agent.actor_logstd.exp(), agent.actor_logstd
+    new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std, log_std)
     mb_advantages = b["advantages"][idx]
     if args.norm_adv:
         mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
@@ -500,9 +504,9 @@ def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, std, args):
     )
     v_loss = value_loss(new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss)
     # Eq. 3.4; its entropy S is a constant with a fixed std (no gradient), kept in the loss (detail 1)
-    loss = pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss
+    loss = pg_loss - args.ent_coef * entropy_of(log_std, agent.act_dim) + args.vf_coef * v_loss
     if args.penalty_coef:  # Eq. 4.5's penalty in the loss only if --penalty-coef > 0
-        loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()
+        loss = loss + args.penalty_coef * penalty(new_mean, b["actions"][idx])
     ms_loss = None
     if ms is not None:  # Eq. 4.1, Alg. 1's update(MS, Dataset_MS): MSE to the stored actions (detail 5)
         ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
@@ -522,9 +526,9 @@ def clip_grad_norms_(param_lists, max_norm):
         start += len(net_grads)
 
 
-def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
+def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, args):
     """A step of update(): minibatch_loss, its gradient, a norm clip per net (param_lists), Adam."""
-    loss, *parts = minibatch_loss(agent, ms, b, idx, *ms_batch, std, args)
+    loss, *parts = minibatch_loss(agent, ms, b, idx, *ms_batch, args)
     for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
         param.grad = None
     loss.backward()
@@ -533,7 +537,7 @@ def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, std, arg
     return parts
 
 
-def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, step_fn=minibatch_step):
+def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_step):
     """Alg. 1: for K epochs, update(agent, Replay) and update(MS, Dataset_MS). Returns the statistics.
     step_fn: minibatch_step, or its compiled form (--compile)."""
     batch_size, act_dim = b["actions"].shape
@@ -543,10 +547,12 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, step_fn=minib
     ms_states = ms_actions = ms_idx = ms_loss = None
     param_lists = [list(agent.parameters())]
     if train_ms:
-        ms_states, ms_actions = ms_dataset.tensors()
-        ms_states = agent.obs_norm(ms_states)
+        ms_states, ms_actions = ms_dataset.tensors()  # raw states, as stored:
+        ms_states = agent.obs_norm(ms_states)  # normalised as the batch's are, by the normaliser of now
         param_lists.append(list(ms.parameters()))
-    for epoch in range(args.update_epochs):  # noqa: B007 (read after the loop: the epochs run)
+    epochs_run = 0  # all K, unless --target-kl stops them
+    for _ in range(args.update_epochs):
+        epochs_run += 1
         perm = torch.randperm(batch_size)
         epoch_log_ratio = torch.empty(batch_size)
         for start in range(0, batch_size, minibatch_size):
@@ -555,22 +561,23 @@ def update(agent, ms, optimizer, b, ms_dataset, std, args, ms_rng, step_fn=minib
                 ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
             ms_batch = (ms_states, ms_actions, ms_idx)
             pg_loss, v_loss, ms_loss, log_ratio = step_fn(
-                agent, ms if train_ms else None, optimizer, param_lists, b, idx, ms_batch, std, args
+                agent, ms if train_ms else None, optimizer, param_lists, b, idx, ms_batch, args
             )
             epoch_log_ratio[idx] = log_ratio.detach()
         kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)
         clipped += epoch_clipped
         if args.target_kl is not None and kl > args.target_kl:
             break
-    with torch.no_grad():  # Eq. 4.5: penalty, the behaviour actions against the updated actor's means
-        l_e, mean_gap = penalty(agent.actor_mean(b["nobs"]), b["actions"], b["behavior_mean"])
+    with torch.no_grad():  # Eq. 4.5: penalty, the updated actor's means against the behaviour actions
+        actor_mean = agent.actor_mean(b["nobs"])
+        l_e, mean_gap = penalty(actor_mean, b["actions"]), penalty(actor_mean, b["behavior_mean"])
     n_ms = int(b["ms_drawn"].sum())
     n_clipped_agent, n_clipped_ms = clipped.tolist()
-    agent_samples = (epoch + 1) * (batch_size - n_ms)  # agent-drawn samples over the epochs run
+    agent_samples = epochs_run * (batch_size - n_ms)  # agent-drawn samples over the epochs run
     return {
         "policy_loss": pg_loss.item(),
         "value_loss": v_loss.item(),
-        "entropy": float(entropy_of(std, act_dim)),  # at the std that drew the rollout
+        "entropy": float(entropy_of(b["log_std"], act_dim)),  # at the std that drew the rollout
         "approx_kl": kl.item(),
         "ms_loss": "" if ms_loss is None else ms_loss.item(),
         "ms_trained": train_ms,
@@ -649,6 +656,16 @@ def make_learner(args, obs_dim, act_dim, low, high):
     return Learner(agent, ms, optimizer, ms_dataset, reward_scaler, ms_rng)
 
 
+# progress.csv's columns after global_step and episodic_return, by TensorBoard group (a tag: group/name)
+TAG_GROUPS = {
+    "charts": "std sps learning_rate",
+    "losses": "policy_loss value_loss entropy approx_kl agent_clip_fraction penalty penalty_mean_gap",
+    "ms": "ms_active ms_threshold ms_dataset_pairs ms_loss ms_sample_fraction ms_clip_share",
+}
+TAGS = {k: f"{group}/{k.removeprefix('ms_')}" for group, keys in TAG_GROUPS.items() for k in keys.split()}
+TAGS["sps"] = "charts/SPS"
+
+
 def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     """One iteration of Alg. 1: the mixture's rollout, then agent's and MS's update; its progress.csv row."""
     tick = time.time()
@@ -660,10 +677,13 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     # --std-mode learned the agent's own as it is at the rollout's start (a tensor, a std per action dim)
     fixed = agent.actor_logstd is None
     std = std_schedule(run.global_step, *std_params(args)) if fixed else agent.actor_logstd.detach().exp()
+    log_std = math.log(std) if fixed else agent.actor_logstd.detach().clone()
     # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
     ms_active = run.ms_trained
     if ms_active and run.ms_active_from is None:
         run.ms_active_from = run.global_step
+    # MS acts (acting_ms: the rollout and its behaviour density) once trained; it trains (ms, in update) from
+    # the first update with an episode in Dataset_MS: so it trains an update before it first acts
     acting_ms = ms if ms_active else None
     # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
     episodes_before = len(run.returns)
@@ -673,10 +693,8 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     run.seconds["rollout"] += time.time() - tick
     tick = time.time()
     # Alg. 1, phase 2: K epochs of update(agent, Replay) and update(MS, Dataset_MS)
-    batch = prepare_batch(agent, acting_ms, rollout, std, args)
-    stats = update(
-        agent, ms, learner.optimizer, batch, ms_dataset, std, args, learner.ms_rng, learner.step_fn
-    )
+    batch = prepare_batch(agent, acting_ms, rollout, std, log_std, args)
+    stats = update(agent, ms, learner.optimizer, batch, ms_dataset, args, learner.ms_rng, learner.step_fn)
     run.ms_trained = run.ms_trained or stats["ms_trained"]
     agent.obs_norm.update(batch["obs"])  # once per iteration, after the update (detail 3)
     run.seconds["update"] += time.time() - tick
@@ -743,11 +761,11 @@ def evaluate(agent, env_id, episodes, noise, seed, video_dir=None, video_episode
 @dataclass
 class Args:
     # --- the run
-    exp_name: str = "ppo_ms"  # the name of this experiment, part of the default run name
+    exp_name: str | None = None  # the experiment's name, in the default run name; None: ppo_ms (--no-ms: ppo)
     seed: int = 1  # seed of torch, numpy and the envs; MS uses its own generator seeded from it
     torch_threads: int = 1  # torch CPU threads (1 is fastest for nets this small on 2 cores)
     compile: bool = False  # torch.compile each update step (faster once warm; needs a C++ compiler)
-    output_dir: str = "runs"  # folder holding the run folders
+    output_dir: str = "runs"  # folder of run folders; progress.csv's row of an iteration: the step it ends at
     run_name: str | None = None  # run folder name; None: {env_id}__{exp_name}__{seed}__{unix time}
     progress: bool = True  # show a progress bar
     resume: str | None = None  # a run folder: continue its run from its resume.pt, with its own flags
@@ -780,7 +798,7 @@ class Args:
     std_decay_freq: int | None = None  # env steps per decay period; None: the preset's
     std_min: float | None = None  # minimum std; None: the preset's
     # --- Model-Support
-    ms: bool = True  # use Model-Support (--no-ms is plain PPO)
+    ms: bool = True  # use Model-Support (--no-ms: plain PPO); "active from step S": from row S's next rollout
     ms_p: float = 0.95  # probability p that the agent, not MS, draws an action (Eq. 4.2)
     ms_threshold_factor: float = 0.8  # factor in [0, 1) of Eq. 5.1: threshold = best - (1 - factor) * |best|
     ms_threshold: float | None = None  # absolute threshold_MS, which wins over every other source
@@ -853,6 +871,12 @@ def check_args(args, argv=()):  # argv: the command line, where a flag counts as
         below_high = value <= high if interval[-1] == "]" else value < high
         if not (above_low and below_high):
             raise UsageError(f"{flag} must lie in {interval}, got {value}")
+    if args.env_id is not None and not args.env_id.strip():
+        raise UsageError("--env-id is empty: pass a gymnasium id, such as Hopper-v4")
+    if args.run_name and (Path(args.run_name).name != args.run_name or args.run_name == ".."):
+        raise UsageError(
+            f"--run-name {args.run_name!r} must name one folder; --output-dir gives where it goes"
+        )
     if args.std_mode == "learned" and (given := {a.split("=")[0] for a in argv} & set(STD_FLAGS)):
         raise UsageError(f"{' '.join(sorted(given))} set Table 1's fixed std: drop with --std-mode learned")
     std_init, decay_rate, decay_freq, std_min = std_params(args)
@@ -923,9 +947,20 @@ def machine():
 
 
 def atomic_save(write, path):
-    """Write to a temporary file, then rename: a crash never leaves half a file."""
-    write(f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)
+    """Write to a temporary file, then rename: a crash never leaves half a file, nor a stop a .tmp (Ctrl-C
+    raises here, and SIGTERM too: main makes it an exit). A kill -9 can leave one: remove_leftovers."""
+    try:
+        write(f"{path}.tmp")
+        os.replace(f"{path}.tmp", path)
+    except BaseException:
+        Path(f"{path}.tmp").unlink(missing_ok=True)
+        raise
+
+
+def remove_leftovers(run_dir):
+    """--resume and --overwrite: the .tmp files a kill -9 in atomic_save left (never a record)."""
+    for leftover in Path(run_dir).glob("*.tmp"):
+        leftover.unlink()
 
 
 def save_json(obj, path):
@@ -1014,6 +1049,8 @@ def evaluate_checkpoint(args):
     record = os.path.join(run_dir, "eval_clean.json" if args.eval_noise == "none" else "eval.json")
     if os.path.exists(record) and not args.overwrite:
         raise UsageError(f"{record} exists: pass --overwrite to replace it, or test into another folder")
+    if args.overwrite:
+        remove_leftovers(run_dir)
     torch.set_num_threads(args.torch_threads)  # --compile has nothing to compile here: one state at a time
     return run_evaluation(agent, args, env_id, run_dir, trained_by)
 
@@ -1026,10 +1063,10 @@ class StepNets(nn.ModuleDict):  # {"agent", "ms"} as one module, its forward min
 
 
 def functional_step(nets, params, states, b, idx, ms_batch, numbers, args):
-    """minibatch_step on {name: parameter} and {name: Adam's state}, in place; numbers: std, lr, betas, eps"""
-    std, lr, beta1, beta2, eps = numbers
+    """minibatch_step on {name: parameter} and {name: Adam's state}, in place; numbers: lr, betas, eps"""
+    lr, beta1, beta2, eps = numbers
     grads, (pg_loss, v_loss, *ms_loss, log_ratio) = torch.func.grad(
-        lambda named: torch.func.functional_call(nets, named, (b, idx, *ms_batch, std, args)), has_aux=True
+        lambda named: torch.func.functional_call(nets, named, (b, idx, *ms_batch, args)), has_aux=True
     )(params)
     by_net = [[g for k, g in grads.items() if k.split(".")[0] == net] for net in ("agent", "ms")]
     for net_grads in filter(None, by_net):  # clip_grad_norms_ (a norm a net) with inductor's own norms
@@ -1046,19 +1083,17 @@ def functional_step(nets, params, states, b, idx, ms_batch, numbers, args):
 
 
 class CompiledStep:
-    """update()'s step_fn under --compile: its minibatch step as one call. Eager, a step is a dozen calls (the
-    loss, the autograd engine, the clips, Adam), each with its own dispatch; here functional_step compiled,
-    one graph, on the run's own parameters and the optimizer's state as it is at each call (a resume.pt loaded
-    after the warm-up included). `calls` counts the compiled steps. Made before the run folder, warmed up on
-    a copy of the learner (a failure: a UsageError); if dynamo gives up later (past its recompile limit, an
-    error under fullgraph), one line says so and minibatch_step goes on."""
+    """update()'s step_fn under --compile: functional_step compiled, one call a minibatch step (eager's is a
+    dozen, each with its dispatch), on the run's parameters and optimizer state as they are at each call.
+    Warmed up on a copy of the learner (a failure: a UsageError); if dynamo gives up later, one line says so
+    and minibatch_step goes on. `calls` counts the compiled steps."""
 
     def __init__(self, args, learner):
         print("--compile: warming up torch.compile on a copy of the nets ...", flush=True)
         start = time.time()
         # fullgraph: a graph break is an error; cpp_wrapper: the graph's calls from C++ (an update 7% faster)
         self.compiled = torch.compile(functional_step, fullgraph=True, options={"cpp_wrapper": True})
-        self.pair, self.calls, batch_size = None, 0, args.num_envs * args.num_steps
+        self.pair, self.batch, self.calls, batch_size = None, None, 0, args.num_envs * args.num_steps
         data = torch.Generator().manual_seed(0)
         agent, ms, optimizer = copy.deepcopy((learner.agent, learner.ms, learner.optimizer))  # draws nothing
         obs_dim, act_dim = agent.obs_dim, agent.act_dim
@@ -1069,14 +1104,14 @@ class CompiledStep:
             torch._dynamo.mark_dynamic(dataset_tensor, 0)
         idx = torch.arange(batch_size // args.num_minibatches)
         ms_batch = (ms_states, ms_actions, idx.clone())  # a clone: dynamo would guard on one idx twice
-        std = 0.5 if agent.actor_logstd is None else agent.actor_logstd.detach().exp()  # a rollout's std
+        b.update(std=0.5, log_std=math.log(0.5))  # a rollout's std
         try:  # without MS (PPO, or Dataset_MS still empty), then with it
             for warm_ms in (None, ms) if ms else (None,):
-                self.compiled_step(agent, warm_ms, optimizer, None, b, idx, ms_batch, std, args)
+                self.compiled_step(agent, warm_ms, optimizer, None, b, idx, ms_batch, args)
         except Exception as e:  # inductor raises many types: no compiler, an unsupported platform
             reason = f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"[:300]
             raise UsageError(f"--compile failed ({reason}); the run works without --compile") from None
-        self.pair, self.calls, self.warmup_s = None, 0, time.time() - start  # the warm-up's copy goes
+        self.pair, self.batch, self.calls, self.warmup_s = None, None, 0, time.time() - start  # the copy goes
 
     def __call__(self, *inputs):  # minibatch_step's
         try:
@@ -1087,7 +1122,7 @@ class CompiledStep:
             return minibatch_step(*inputs)
 
     @torch.no_grad()  # in-place updates of parameters; torch.func.grad takes its gradient all the same
-    def compiled_step(self, agent, ms, optimizer, param_lists, b, idx, ms_batch, std, args):
+    def compiled_step(self, agent, ms, optimizer, param_lists, b, idx, ms_batch, args):
         if (agent, ms) != self.pair:  # a new learner, or MS joins
             self.pair, self.nets = (agent, ms), StepNets(dict(agent=agent, ms=ms))
             self.params = dict(self.nets.named_parameters())  # functional_call's names
@@ -1097,21 +1132,16 @@ class CompiledStep:
                 optimizer.state[param].update(step=torch.zeros(()), exp_avg=zeros, exp_avg_sq=zeros.clone())
         states = {name: optimizer.state[param] for name, param in self.params.items()}
         lr = torch.tensor(optimizer.param_groups[0]["lr"], dtype=torch.float64)  # tensors: no recompile
-        numbers = (torch.as_tensor(std), lr, *optimizer.defaults["betas"], optimizer.defaults["eps"])
-        parts = self.compiled(self.nets, self.params, states, b, idx, ms_batch, numbers, args)
+        numbers = (lr, *optimizer.defaults["betas"], optimizer.defaults["eps"])
+        if b is not self.batch:  # the std as a tensor of one per action dim, Table 1's too: one graph for all
+            self.batch = b
+            self.tensors = {**b, **{k: torch.ones(agent.act_dim) * b[k] for k in ("std", "log_std")}}
+        parts = self.compiled(self.nets, self.params, states, self.tensors, idx, ms_batch, numbers, args)
         self.calls += 1
         return parts
 
 
 # ----------------------------------------------------------------------------- logs and --resume
-# progress.csv's columns after global_step and episodic_return, by TensorBoard group (a tag: group/name)
-TAG_GROUPS = {
-    "charts": "std sps learning_rate",
-    "losses": "policy_loss value_loss entropy approx_kl agent_clip_fraction penalty penalty_mean_gap",
-    "ms": "ms_active ms_threshold ms_dataset_pairs ms_loss ms_sample_fraction ms_clip_share",
-}
-TAGS = {k: f"{group}/{k.removeprefix('ms_')}" for group, keys in TAG_GROUPS.items() for k in keys.split()}
-TAGS["sps"] = "charts/SPS"
 COLUMNS = ["global_step", "episodic_return", *TAGS]  # progress.csv's
 RESUME_FORMAT = "ppo_ms resume 1"  # resume.pt's "format": a file without it is not one of ours
 
@@ -1167,6 +1197,8 @@ def open_run(args):
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(f"cannot create the run folder {run_dir} ({e}); pass another --output-dir") from None
+    if args.resume or args.overwrite:
+        remove_leftovers(run_dir)
     return run_name, run_dir
 
 
@@ -1197,6 +1229,7 @@ def log_iteration(writer, progress_file, progress_csv, row):
 
 # ----------------------------------------------------------------------------- train() and the console
 def train(args):
+    args.exp_name = args.exp_name or ("ppo_ms" if args.ms else "ppo")  # the default names what runs
     obs_dim, act_dim, low, high = spaces_of(args.env_id)
     batch_size = args.num_steps * args.num_envs
     num_iterations = args.total_timesteps // batch_size
@@ -1235,6 +1268,7 @@ def train(args):
         summary["resume_step"] = resume_step
         summary["final_std"] = last_std
         summary["compiled_steps"] = learner.step_fn.calls if args.compile else None  # this process's
+        summary["compile_warmup_s"] = None if warmup_s is None else round(warmup_s, 2)  # this process's
         save_json(summary, os.path.join(run_dir, "summary.json"))
         return summary
 
@@ -1247,49 +1281,53 @@ def train(args):
     def request_stop(signum, frame):
         if stop and signum == signal.SIGINT and not writing_records:
             raise KeyboardInterrupt
+        if not stop:  # at once, by os.write: a print while tqdm writes can raise
+            os.write(2, b"\nstopping after this iteration, its records saved; Ctrl-C again stops now\n")
         stop.append(signum)
 
     handlers = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for iteration in range(last_iteration + 1, num_iterations + 1):
-            row = run_iteration(iteration, num_iterations, envs, learner, run, args, writer)
-            last_std = row["std"]
-            writing_records = True
-            log_iteration(writer, progress_file, progress_csv, row)
-            avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
-            if args.save_best and avg_return > run.best_avg_return:
-                run.best_avg_return = avg_return
-                save_agent(os.path.join(run_dir, "agent_best.pt"), learner.agent, learner.ms, args)
-            run.wall_s = time.time() - start_time
-            interrupted = bool(stop)  # one look: a signal after it stops the run after the next iteration
-            if interrupted or iteration % args.save_every == 0:  # the snapshot a --resume continues from
-                save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
-                resume_step = run.global_step
-            summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt
-            writing_records = False
-            if interrupted:
-                break
-            bar.update(batch_size)
-            bar.set_postfix(SPS=row["sps"], ret=f"{avg_return:.1f}", std=last_std, MS=row["ms_active"])
-    except KeyboardInterrupt:  # a second Ctrl-C: stop at once; summary.json and resume.pt stay as they are
-        interrupted = True
-    finally:  # whatever ends the loop, the caller's handlers come back
+    try:  # the caller's handlers come back once the final records are written, whatever ends the loop
+        try:
+            for iteration in range(last_iteration + 1, num_iterations + 1):
+                row = run_iteration(iteration, num_iterations, envs, learner, run, args, writer)
+                last_std = row["std"]
+                writing_records = True
+                log_iteration(writer, progress_file, progress_csv, row)
+                avg_return = np.mean(run.returns[-10:]) if run.returns else -math.inf
+                if args.save_best and avg_return > run.best_avg_return:
+                    run.best_avg_return = avg_return
+                    save_agent(os.path.join(run_dir, "agent_best.pt"), learner.agent, learner.ms, args)
+                run.wall_s = time.time() - start_time
+                interrupted = bool(stop)  # one look: a signal after it stops the run after the next iteration
+                if interrupted or iteration % args.save_every == 0:  # the snapshot a --resume continues from
+                    save_resume(run_dir, iteration, learner, run, args, progress_file.tell())
+                    resume_step = run.global_step
+                summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt
+                writing_records = False
+                if interrupted:
+                    break
+                bar.update(batch_size)
+                bar.set_postfix(SPS=row["sps"], ret=f"{avg_return:.1f}", std=last_std, MS=row["ms_active"])
+        except KeyboardInterrupt:  # a second Ctrl-C: stop now; summary.json and resume.pt stay as they are
+            interrupted = True
+        writing_records = True  # the final records (agent.pt at a second Ctrl-C too): a signal waits for them
+        bar.close()
+        for env in envs:
+            env.close()
+        save_agent(os.path.join(run_dir, "agent.pt"), learner.agent, learner.ms, args)
+        if not interrupted:
+            Path(run_dir, "resume.pt").unlink(missing_ok=True)  # the run is complete: its records stay small
+            resume_step = None
+            summary = save_summary(interrupted=False)
+    finally:
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
-    bar.close()
-    for env in envs:
-        env.close()
-    save_agent(os.path.join(run_dir, "agent.pt"), learner.agent, learner.ms, args)  # also at a second Ctrl-C
-    if not interrupted:
-        Path(run_dir, "resume.pt").unlink(missing_ok=True)  # the run is complete: its records stay small
-        resume_step = None
-        summary = save_summary(interrupted=False)
     writer.close()
     progress_file.close()
     if interrupted:  # after a second Ctrl-C before the first save, nothing to resume from
         then = f"--resume {run_dir} goes on" if resume_step is not None else "no resume.pt yet"
         print(f"interrupted: agent.pt, summary.json in {run_dir}; {then}", file=sys.stderr)
-    elif args.eval_episodes:
+    elif args.eval_episodes and not stop:  # a stop asked for while the final records were written: no test
         summary["eval"] = run_evaluation(learner.agent, args, args.env_id, run_dir, summary["code_sha256"])
     print(describe_end(summary, run_dir, last_std, args))
     return summary
@@ -1358,7 +1396,7 @@ def describe_end(s, run_dir, std, args):
     lines = [
         f"run folder: {run_dir}" + (" (interrupted)" if s["interrupted"] else ""),
         f"training return, the behaviour policy (sampled with std {std:g}{share}):",
-        f"  last 10 episodes {last_10}, best episode {best} (of {s['episodes']})",
+        f"  last 10 episodes {last_10}, best episode {best} (of {s['episodes']} episodes)",
         f"MS: {ms}",
     ]
     scores = "no test"
@@ -1376,14 +1414,36 @@ def parse_args(argv):
     box = io.StringIO()
     try:
         with contextlib.redirect_stderr(box):
-            return tyro.cli(Args, args=argv, description="\n\n".join([title, *examples]))
+            try:
+                return tyro.cli(Args, args=argv, description="\n\n".join([title, *examples]))
+            finally:
+                sys.stdout.flush()  # --help's text now: a closed pipe fails here, not at Python's exit
+    except BrokenPipeError:  # --help into a closed pipe (`--help | head -1`): a quiet end, as cat's
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python's own flush at exit too
+        sys.exit(0)
     except SystemExit as e:
         if e.code in (0, None):
             raise
-        # tyro's box: a title line, then the message up to a rule of ─ (or the box's end)
-        texts = (line.strip("│╭╮╰╯ ") for line in box.getvalue().splitlines()[1:])
-        message = takewhile(lambda text: text and not set(text) <= set("─"), texts)
-        raise UsageError(" ".join(message) + " (see --help)") from None
+        raise UsageError(tyro_message(box.getvalue()) + " (see --help)") from None
+
+
+def tyro_message(box):
+    """tyro's error box as one line: its message (up to the box's first rule); unknown flags named as flags
+    (their values left out), with the flags tyro suggests instead ("perhaps you meant")."""
+    lines = [line.strip("│╭╮╰╯ ") for line in box.splitlines()[1:]]  # after the title, its rule (if plain)
+    rules = set("─-")  # a box's, or a plain one's (tyro writes a plain box where it cannot draw one)
+    body = lines[1:] if lines and set(lines[0]) <= rules else lines
+    message = " ".join(takewhile(lambda text: text and not set(text) <= rules, body))
+    if not message.startswith("Unrecognized options: "):
+        return message.removeprefix("Error parsing ")
+    words = message.removeprefix("Unrecognized options: ").split(", ")
+    flags = [word for word in words if word.startswith("-")]  # the others: values
+    flag_lines = [line for line in lines if line[:2] == "--" and line.strip("-")]  # not a plain box's rule
+    guesses = [word.strip(",") for line in flag_lines for word in line.split() if word[:2] == "--"]
+    message = f"unrecognized flag {' '.join(flags)}" if flags else f"unexpected value {' '.join(words)}"
+    return message + (
+        f"; perhaps you meant {', '.join(sorted(guesses))}" if guesses else ""
+    )  # tyro's order varies
 
 
 def main(argv=None):
@@ -1392,6 +1452,9 @@ def main(argv=None):
     # Silenced, so that bad input prints one line: gymnasium's warning on v4 ids, MuJoCo's on settotalmass
     warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)
     warnings.filterwarnings("ignore", "MuJoCo: compiler attribute 'settotalmass'", RuntimeWarning)
+    signal.signal(
+        signal.SIGTERM, lambda signum, frame: sys.exit(143)
+    )  # an exit that tidies, as a shell's code
     try:
         args = parse_args(argv)
         if args.capture_video:

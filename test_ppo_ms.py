@@ -87,6 +87,11 @@ def checkpoint(trained_run, tmp_path):
     return tmp_path / "run" / "agent.pt"
 
 
+def log_of(std):
+    """The log of a std: a number (Table 1's), or a tensor of one per action dim (a learned std)."""
+    return std.log() if torch.is_tensor(std) else math.log(std)
+
+
 def load_progress(run_dir):
     with open(os.path.join(run_dir, "progress.csv")) as f:
         return list(csv.DictReader(f))
@@ -149,9 +154,9 @@ def test_ratio_is_one_when_ms_equals_actor(obs_dim, act_dim, batch, std, p, seed
     use_agent = torch.rand(batch, generator=gen) < p
     with torch.no_grad():
         agent_mean, ms_mean = actor(states), ms(states)
-        agent_lp = gaussian_logprob(actions, agent_mean, std)
+        agent_lp = gaussian_logprob(actions, agent_mean, std, math.log(std))
         for mode in ("mixture", "selected"):
-            blp = behavior_logprob(actions, agent_mean, ms_mean, std, p, use_agent, mode)
+            blp = behavior_logprob(actions, agent_mean, ms_mean, std, math.log(std), p, use_agent, mode)
             torch.testing.assert_close(blp, agent_lp, rtol=1e-12, atol=1e-9)
             advantages = torch.randn(batch, generator=gen, dtype=torch.float64)
             _, log_ratio = clipped_policy_loss(agent_lp, blp, advantages, 0.2)
@@ -175,7 +180,9 @@ def test_mixture_logprob_formula_bounds_and_selected(act_dim, batch, std, p, see
     def t(x):
         return torch.tensor(x, dtype=torch.float64)
 
-    mix = behavior_logprob(t(a), t(mu1), t(mu2), std, p, torch.tensor(use_agent), "mixture").numpy()
+    log_std = math.log(std)
+
+    mix = behavior_logprob(t(a), t(mu1), t(mu2), std, log_std, p, torch.tensor(use_agent), "mixture").numpy()
 
     # reference in numpy: log(p N1 + (1 - p) N2), N the isotropic Gaussian density
     def log_n(mu):
@@ -186,10 +193,10 @@ def test_mixture_logprob_formula_bounds_and_selected(act_dim, batch, std, p, see
         ref = np.logaddexp(np.log(p) + l1, np.log1p(-p) + l2)
     np.testing.assert_allclose(mix, ref, rtol=1e-9, atol=1e-9)
     assert np.all(mix >= np.minimum(l1, l2) - 1e-9) and np.all(mix <= np.maximum(l1, l2) + 1e-9)
-    at_one = behavior_logprob(t(a), t(mu1), t(mu2), std, 1.0, torch.tensor(use_agent), "mixture").numpy()
-    np.testing.assert_array_equal(at_one, gaussian_logprob(t(a), t(mu1), std).numpy())
-    selected = behavior_logprob(t(a), t(mu1), t(mu2), std, p, torch.tensor(use_agent), "selected").numpy()
-    np.testing.assert_allclose(selected, np.where(use_agent, l1, l2), rtol=1e-12, atol=1e-9)
+    at_one = behavior_logprob(t(a), t(mu1), t(mu2), std, log_std, 1.0, torch.tensor(use_agent), "mixture")
+    np.testing.assert_array_equal(at_one.numpy(), gaussian_logprob(t(a), t(mu1), std, log_std).numpy())
+    selected = behavior_logprob(t(a), t(mu1), t(mu2), std, log_std, p, torch.tensor(use_agent), "selected")
+    np.testing.assert_allclose(selected.numpy(), np.where(use_agent, l1, l2), rtol=1e-12, atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- 4. std schedule
@@ -433,6 +440,7 @@ def test_end_to_end_files(tmp_path, env_id):
     assert any(n.startswith("events.out.tfevents") for n in os.listdir(run_dir))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["ms_active_from_step"] == 256 and summary["ms_sample_fraction"] > 0
+    assert summary["compile_warmup_s"] is None and summary["exp_name"] == "ppo_ms"
     assert summary["global_step"] == 1536 and summary["episodes"] > 0 and not summary["interrupted"]
     rows = load_progress(run_dir)
     assert len(rows) == 6 and rows[0]["ms_active"] == "0" and rows[-1]["ms_active"] == "1"
@@ -454,7 +462,7 @@ def test_end_to_end_files(tmp_path, env_id):
         "training return, the behaviour policy (sampled with std 0.6; once MS is active, "
         "5% of the actions from MS):",
         f"  last 10 episodes {summary['final_avg_return']:.1f}, "
-        f"best episode {summary['best_return']:.1f} (of {summary['episodes']})",
+        f"best episode {summary['best_return']:.1f} (of {summary['episodes']} episodes)",
         f"MS: active from step 256 of 1,536, drew {summary['ms_sample_fraction']:.1%} of the actions since",
         f"noisy test, the agent alone (mean action): mean {test['mean']:.1f} of 2 episodes (mixed)",
     ]
@@ -481,10 +489,19 @@ def test_the_console_says_why_ms_never_activated_and_run_folders_suit_every_file
     assert summary["ms_active_from_step"] is None and summary["best_return"] < 0
     assert out[-3:] == [
         f"  last 10 episodes {summary['final_avg_return']:.1f}, "
-        f"best episode {summary['best_return']:.1f} (of {summary['episodes']})",
+        f"best episode {summary['best_return']:.1f} (of {summary['episodes']} episodes)",
         f"MS: never active: best episode {summary['best_return']:.1f} < threshold 500000000.0",
         "no test",
     ]
+
+
+def test_a_no_ms_runs_default_folder_and_record_name_plain_ppo(tmp_path, capsys):
+    summary = ppo_ms.train(tiny_args(tmp_path, ms=False, run_name=None, total_timesteps=128))
+    (run_dir,) = tmp_path.iterdir()
+    assert run_dir.name.startswith("Hopper-v4__ppo__1__") and summary["exp_name"] == "ppo"
+    assert json.loads((run_dir / "summary.json").read_text())["ms_enabled"] is False
+    named = ppo_ms.train(tiny_args(tmp_path, ms=False, run_name=None, exp_name="mine", total_timesteps=128))
+    assert named["exp_name"] == "mine" and len(list(tmp_path.glob("Hopper-v4__mine__1__*"))) == 1
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -524,7 +541,67 @@ BAD_INPUT = [
     (["--checkpoint", "runs/x/agent.pt"], "--eval-only"),
     (["--num-minibatches", "7"], "must divide num_envs * num_steps (64)"),
     (["--env-id", "Pendulum-v1", "--ppo-best-return", "/no/such/run"], "--ppo-best-return"),
+    (["--env-id", ""], "--env-id is empty"),
+    (["--env-id", "  "], "--env-id is empty"),
+    (["--run-name", "a/b"], "--run-name 'a/b' must name one folder"),
+    (["--run-name", ".."], "--run-name '..' must name one folder"),
+    (["--eval-only", "--checkpoint", "x.pt", "--run-name", "../x"], "--run-name '../x' must name one folder"),
 ]
+
+
+@pytest.mark.parametrize(
+    "flags, line",
+    [
+        (["--seed", "x"], "error: --seed: invalid literal for int() with base 10: 'x' (see --help)"),
+        (
+            ["--totl-timesteps", "4096"],
+            "error: unrecognized flag --totl-timesteps; perhaps you meant --total-timesteps (see --help)",
+        ),
+        (
+            ["--no-msx", "--sed", "3"],
+            "error: unrecognized flag --no-msx --sed; perhaps you meant --ms, --no-ms, --seed (see --help)",
+        ),
+        (["--seed", "1", "2"], "error: unexpected value 2 (see --help)"),
+        (
+            ["--eval-noise", "loud"],
+            "error: invalid choice 'loud' for argument '--eval-noise'. Expected one of "
+            "('none', 'add', 'mul', 'mixed'). (see --help)",
+        ),
+    ],
+)
+def test_a_flag_tyro_cannot_read_is_one_clean_line_that_names_flags_as_flags(capsys, flags, line):
+    """No doubled "Error"; an unknown flag named alone (its value left out), with tyro's own suggestions."""
+    with pytest.raises(SystemExit) as exit_info:
+        ppo_ms.main(flags)
+    assert exit_info.value.code == 2 and capsys.readouterr().err.splitlines() == [line]
+
+
+def test_help_and_readme_say_what_a_rows_step_is_and_where_active_from_is_read():
+    """progress.csv's row of an iteration has the step it ends at; "active from step S": the rollout after
+    row S (whose ms_active is 0), the end line's words."""
+    shown = " ".join(word for word in run_cli("--help").stdout.split() if word != "│")  # tyro's box drawn
+    assert "progress.csv's row of an iteration: the step it ends at" in shown
+    assert '"active from step S": from row S\'s next rollout' in shown
+    readme = " ".join(open(os.path.join(HERE, "README.md")).read().split())
+    assert "stamped with the env step its iteration ends at" in readme
+    assert '"MS active from step S" at the end means from the rollout after row S' in readme
+
+
+def test_help_into_a_closed_pipe_ends_quietly_with_exit_0():
+    """`--help | head -1`: the reader is gone before the parser writes; no traceback, exit 0, three times."""
+    for _ in range(3):
+        read_end, write_end = os.pipe()
+        os.close(read_end)
+        with open(write_end, "wb") as stdout:
+            r = subprocess.run(
+                [sys.executable, os.path.join(HERE, "ppo_ms.py"), "--help"],
+                stdout=stdout,
+                stderr=subprocess.PIPE,
+                text=True,
+                timeout=120,
+                cwd=HERE,
+            )
+        assert (r.returncode, r.stderr) == (0, "")
 
 
 @pytest.mark.parametrize("flags,words", BAD_INPUT)
@@ -853,6 +930,10 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     finally:
         proc.kill()
     assert proc.returncode == 130, err
+    lines = err.splitlines()  # answered at once, once: before the run's last line
+    answer = "stopping after this iteration, its records saved; Ctrl-C again stops now"
+    assert lines.count(answer) == 1 and lines.index(answer) < len(lines) - 1, err
+    assert lines[-1].startswith("interrupted: agent.pt, summary.json in ") and "--resume" in lines[-1], err
     summary = json.loads((tmp_path / "stopped" / "summary.json").read_text())
     assert summary["interrupted"] is True and 0 < summary["global_step"] < 2_000_000
     agent, _ = ppo_ms.load_agent(str(tmp_path / "stopped" / "agent.pt"))
@@ -885,6 +966,89 @@ def test_an_exception_in_training_gives_sigterm_its_handler_back(tmp_path, monke
         assert signal.getsignal(signal.SIGTERM) is own and signal.getsignal(signal.SIGINT) is previous_int
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+# A stop in the middle of a record's write: its atomic_save's write (torch.save or Path.write_text) sends the
+# signal to the process once the .tmp is written; then the file's name, the exit code and what stays
+SIGNAL_IN_A_WRITE = """
+import os, pathlib, signal, sys, torch
+sys.path.insert(0, {here!r})
+import ppo_ms
+target, sig = {target!r}, getattr(signal, {sig!r})
+real_save, real_write = torch.save, pathlib.Path.write_text
+def signalled(path):
+    if str(path).endswith(target + ".tmp"):
+        os.kill(os.getpid(), sig)
+def save(obj, path, *a, **kw):
+    real_save(obj, path, *a, **kw)
+    signalled(path)
+def write_text(self, *a, **kw):
+    real_write(self, *a, **kw)
+    signalled(self)
+torch.save, pathlib.Path.write_text = save, write_text
+ppo_ms.main(sys.argv[1:])
+"""
+
+
+@pytest.mark.parametrize(
+    "target, sig, code",
+    [
+        ("summary.json", "SIGINT", 130),  # the first one, before the loop: Python's own Ctrl-C
+        ("resume.pt", "SIGINT", 130),  # in the loop: train's handler, a first Ctrl-C
+        ("agent.pt", "SIGINT", 0),  # the final records: the run is complete, its test skipped
+        ("agent.pt", "SIGTERM", 0),
+        ("eval.json", "SIGTERM", 143),  # the test: main's SIGTERM exit
+        ("eval.json", "SIGINT", 130),
+    ],
+)
+def test_a_stop_in_the_middle_of_a_write_leaves_no_tmp(tmp_path, target, sig, code):
+    flags = ["--output-dir", str(tmp_path), "--run-name", "run", "--total-timesteps", "512", "--num-steps"]
+    flags += ["128", "--num-minibatches", "4", "--update-epochs", "1", "--no-ms", "--no-progress"]
+    flags += ["--eval-episodes", "1", "--save-every", "2"]
+    script = SIGNAL_IN_A_WRITE.format(here=HERE, target=target, sig=sig)
+    r = subprocess.run(
+        [sys.executable, "-c", script, *flags],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=HERE,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    assert r.returncode == code, r.stderr
+    assert "Traceback" not in r.stderr and sorted(os.listdir(tmp_path / "run")) == sorted(
+        n for n in os.listdir(tmp_path / "run") if not n.endswith(".tmp")
+    )
+    if target == "summary.json":  # stopped in its first record, before any training: that record not made
+        assert not (tmp_path / "run" / "summary.json").exists()
+        return
+    assert (tmp_path / "run" / "agent.pt").is_file()
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["interrupted"] == (
+        target == "resume.pt"
+    )
+
+
+@pytest.mark.parametrize("how", ["resume", "overwrite", "eval-only overwrite"])
+def test_a_tmp_that_a_kill_9_left_is_removed_by_the_next_resume_or_overwrite(tmp_path, monkeypatch, how):
+    """A kill -9 in atomic_save leaves a half-written .tmp beside its record: the next --resume of the run,
+    or --overwrite of its folder (a training's, a test's), removes it."""
+    folder = ["--output-dir", str(tmp_path), "--run-name", "run"]
+    if how == "eval-only overwrite":
+        ppo_ms.train(tiny_args(tmp_path, ms=False, run_name="trained"))
+        again = ["--eval-only", "--checkpoint", str(tmp_path / "trained"), "--eval-episodes", "1", *folder]
+        ppo_ms.main(again)
+        left, again = ["eval.json.tmp"], [*again, "--overwrite"]
+    else:
+        interrupted_run(tmp_path, monkeypatch)  # tmp_path/run: resume.pt after iteration 3
+        left = ["summary.json.tmp", "resume.pt.tmp", "agent.pt.tmp"]
+        again = ["--resume", str(tmp_path / "run"), "--no-progress"]
+        if how == "overwrite":
+            again = [*folder, "--overwrite", "--no-ms", "--no-progress", "--eval-episodes", "0"]
+            again += ["--total-timesteps", "128", "--num-steps", "64", "--num-minibatches", "4"]
+    for name in left:
+        (tmp_path / "run" / name).write_bytes(b"half")
+    ppo_ms.main(again)
+    assert not [name for name in os.listdir(tmp_path / "run") if name.endswith(".tmp")]
 
 
 # ----------------------------------------------------------------------------- Alg. 1 in the trainer's phases
@@ -938,7 +1102,7 @@ def test_eq_4_3_denominator_is_the_behaviour_density(mode):
     ms = None if mode == "inactive" else ms
     std = 0.2
     r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(1))
-    b = prepare_batch(agent, ms, r, std, args)
+    b = prepare_batch(agent, ms, r, std, log_of(std), args)
     a = r.actions.reshape(-1, agent.act_dim).astype(np.float64)
     obs = torch.from_numpy(r.obs.reshape(-1, agent.obs_dim))
     with torch.no_grad():  # recomputed from the stored rollout, in float64 numpy
@@ -1001,8 +1165,8 @@ def test_eq_4_1_ms_learns_the_stored_actions():
 
     before = mse()
     for _ in range(4):
-        b = prepare_batch(agent, None, r, 0.3, args)
-        stats = update(agent, ms, optimizer, b, data, 0.3, args, ms_rng)
+        b = prepare_batch(agent, None, r, 0.3, math.log(0.3), args)
+        stats = update(agent, ms, optimizer, b, data, args, ms_rng)
     assert stats["ms_trained"] and stats["ms_loss"] != ""
     assert mse() < 0.4 * before, (before, mse())
 
@@ -1051,11 +1215,11 @@ def one_update(learning_rollout, edit=lambda b: None, **kw):
     edited by edit(batch) first; kw changes the Args."""
     agent, r, args = learning_rollout
     agent, args = copy.deepcopy(agent), dataclasses.replace(args, **kw)
-    b = prepare_batch(agent, None, r, 0.5, args)
+    b = prepare_batch(agent, None, r, 0.5, math.log(0.5), args)
     edit(b)
     optimizer = RecordingAdam(agent.parameters(), lr=args.learning_rate)
     torch.manual_seed(0)  # the minibatches' order
-    stats = update(agent, None, optimizer, b, None, 0.5, args, None)
+    stats = update(agent, None, optimizer, b, None, args, None)
     return agent, b, stats, optimizer
 
 
@@ -1075,7 +1239,7 @@ def test_one_update_lowers_both_losses_and_moves_the_log_probs_with_the_advantag
 
     def losses(net):
         with torch.no_grad():
-            logprob = gaussian_logprob(b["actions"], net.actor_mean(b["nobs"]), 0.5)
+            logprob = gaussian_logprob(b["actions"], net.actor_mean(b["nobs"]), 0.5, math.log(0.5))
             pg_loss, _ = clipped_policy_loss(logprob, b["behavior_lp"], advantages, 0.2)
             v_loss = ppo_ms.value_loss(net.critic(b["nobs"]).view(-1), b["values"], b["returns"], 0.2, False)
         return logprob, pg_loss.item(), v_loss.item()
@@ -1123,10 +1287,10 @@ def test_penalty_coef_pulls_the_actor_towards_the_behaviour_actions():
     distance = {}
     for coef in (0.0, 2.0):
         net, coef_args = copy.deepcopy(agent), dataclasses.replace(args, penalty_coef=coef)
-        b = prepare_batch(net, ms, r, std, coef_args)
+        b = prepare_batch(net, ms, r, std, log_of(std), coef_args)
         torch.manual_seed(0)
         optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate, eps=1e-5)
-        distance[coef] = update(net, None, optimizer, b, None, std, coef_args, None)["penalty"]
+        distance[coef] = update(net, None, optimizer, b, None, coef_args, None)["penalty"]
     assert distance[2.0] < 0.95 * distance[0.0], distance
 
 
@@ -1141,8 +1305,8 @@ def test_gradient_clipping_bounds_every_step_of_agent_and_ms(learning_rollout):
         data.record(state[None], np.full((1, agent.act_dim), 0.5, np.float32))
     data.end_episode(0, 1.0, 0.0)
     optimizer = RecordingAdam(agent.parameters(), ms.parameters(), lr=args.learning_rate)
-    b = prepare_batch(agent, None, r, 0.5, args)
-    assert update(agent, ms, optimizer, b, data, 0.5, args, torch.Generator().manual_seed(1))["ms_trained"]
+    b = prepare_batch(agent, None, r, 0.5, math.log(0.5), args)
+    assert update(agent, ms, optimizer, b, data, args, torch.Generator().manual_seed(1))["ms_trained"]
     norms = np.array(optimizer.grad_norms)
     assert norms.shape == (8, 2) and np.all(norms <= 1e-3 * (1 + 1e-5)) and np.all(norms > 0.99e-3), norms
 
@@ -1210,7 +1374,7 @@ def pendulum_rollout():
 
 def test_bootstrap_termination_zero_truncation_final_value(pendulum_rollout):
     agent, r, args, _, _ = pendulum_rollout
-    b = prepare_batch(agent, None, r, 0.8, args)
+    b = prepare_batch(agent, None, r, 0.8, math.log(0.8), args)
 
     def value(o):
         return agent.critic(agent.obs_norm(torch.as_tensor(np.asarray(o), dtype=torch.float32))).item()
@@ -1340,9 +1504,9 @@ def test_table_4_counts_clipped_samples_by_drawing_policy():
     )
     std = 0.05
     r = collect_rollout(envs, agent, ms, None, None, run, std, args, torch.Generator().manual_seed(2))
-    b = prepare_batch(agent, ms, r, std, args)
+    b = prepare_batch(agent, ms, r, std, log_of(std), args)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-5, eps=1e-5)
-    stats = update(agent, None, optimizer, b, None, std, args, None)
+    stats = update(agent, None, optimizer, b, None, args, None)
     n_ms = int((~r.use_agent).sum())
     assert n_ms > 50 and stats["clipped_ms"] == n_ms  # far from the actor: every MS-drawn ratio is ~0
     assert stats["clipped_agent"] < 0.05 * (r.use_agent.sum())
@@ -1356,7 +1520,9 @@ def test_table_4_counts_clipped_samples_by_drawing_policy():
 def test_approx_kl_is_finite_where_the_ratio_underflows():
     # std 0.01 and a 0.1 gap between the means: the ratio of an MS-drawn action is exp(-50) or less
     a, agent_mean, ms_mean = torch.zeros(1, 1), torch.full((1, 1), 0.1), torch.zeros(1, 1)
-    log_ratio = gaussian_logprob(a, agent_mean, 0.01) - gaussian_logprob(a, ms_mean, 0.01)
+    log_ratio = gaussian_logprob(a, agent_mean, 0.01, math.log(0.01)) - gaussian_logprob(
+        a, ms_mean, 0.01, math.log(0.01)
+    )
     log_ratio = torch.cat([log_ratio * 20, torch.zeros(1)])  # and one far beyond float32's range
     kl, _ = ratio_stats(log_ratio, torch.tensor([True, False]), 0.2)
     assert math.isfinite(kl.item()) and kl.item() == pytest.approx((-1 - log_ratio[0].item()) / 2)
@@ -1366,7 +1532,7 @@ def test_eq_4_5_penalty_on_a_constructed_batch():
     actor_mean = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
     actions = torch.tensor([[1.0, 0.0], [1.0, 3.0]])
     behavior_mean = torch.tensor([[0.5, 0.0], [1.0, 2.0]])
-    l_e, gap = penalty(actor_mean, actions, behavior_mean)
+    l_e, gap = penalty(actor_mean, actions), penalty(actor_mean, behavior_mean)
     assert l_e.item() == pytest.approx((1 + 0 + 0 + 4) / 4)
     assert gap.item() == pytest.approx((0.25 + 0 + 0 + 1) / 4)
 
@@ -2078,12 +2244,12 @@ def test_compiled_updates_match_eager_within_float32_rounding(learning_rollout, 
         learner.agent.load_state_dict(agent.state_dict(), strict=std_mode == "fixed")  # a learned one: from 0
     for lr, std in ((3e-4, 0.5), (1e-4, 0.3)):
         std = std if std_mode == "fixed" else torch.full((agent.act_dim,), std)  # a rollout's, per dim
-        b = prepare_batch(agent, None, r, std, args)
+        b = prepare_batch(agent, None, r, std, log_of(std), args)
         for learner, step_fn in ((eager, ppo_ms.minibatch_step), (compiled, step)):
             learner.optimizer.param_groups[0]["lr"] = lr
             torch.manual_seed(int(lr * 1e4))  # the minibatches' permutation
             stats = update(
-                learner.agent, learner.ms, learner.optimizer, b, data, std, args, learner.ms_rng, step_fn
+                learner.agent, learner.ms, learner.optimizer, b, data, args, learner.ms_rng, step_fn
             )
             assert stats["ms_trained"]
     assert step.calls == 2 * args.update_epochs * args.num_minibatches
@@ -2122,6 +2288,10 @@ def test_compiled_runs_of_one_seed_are_the_same_run_and_every_step_ran_compiled(
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert summary["compiled"] is True and summary["compiled_by_process"] == [True]
     assert summary["compiled_steps"] == 4 * TINY["update_epochs"] * TINY["num_minibatches"]
+    warm_up = re.search(r"warm-up ([0-9.]+) s", out).group(1)  # the last run's: b's
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["compile_warmup_s"] == pytest.approx(
+        float(warm_up), abs=0.051
+    )
 
 
 @pytest.mark.parametrize("first, then", [(True, False), (False, True), (True, None)])
@@ -2175,7 +2345,7 @@ def test_the_warm_up_leaves_the_generators_alone_and_a_fallback_says_so_once(cap
         for a, m in ((learner.agent, ms), (eager_agent, eager_ms))
     ]
     b = {k: torch.randn(2048) for k in ("advantages", "behavior_lp", "values", "returns")}
-    b.update(nobs=torch.randn(2048, 11), actions=torch.randn(2048, 3))
+    b.update(nobs=torch.randn(2048, 11), actions=torch.randn(2048, 3), std=0.5, log_std=math.log(0.5))
     ms_batch = (torch.randn(500, 11), torch.randn(500, 3), torch.arange(64))
     with pytest.MonkeyPatch.context() as m:
         m.setattr(torch._dynamo.config, "recompile_limit", 1)  # the graph with MS would be the second
@@ -2184,7 +2354,7 @@ def test_the_warm_up_leaves_the_generators_alone_and_a_fallback_says_so_once(cap
                 ((learner.agent, ms), (eager_agent, eager_ms)), optimizers, (step, ppo_ms.minibatch_step)
             ):
                 param_lists = [list(agent.parameters()), list(net.parameters())]
-                step_fn(agent, net, optimizer, param_lists, b, torch.arange(64), ms_batch, 0.5, args)
+                step_fn(agent, net, optimizer, param_lists, b, torch.arange(64), ms_batch, args)
     assert capsys.readouterr().err.count("warning: --compile gave up") == 1 and step.calls == 0
     assert equal_states(learner.agent.state_dict(), eager_agent.state_dict())
     assert equal_states(ms.state_dict(), eager_ms.state_dict())
@@ -2238,19 +2408,21 @@ def test_a_learned_std_draws_for_both_policies_and_the_ratio_divides_by_the_roll
         mean = agent.mean_action(torch.from_numpy(r.obs.reshape(-1, agent.obs_dim))).double().numpy()
     actions = r.actions.reshape(-1, agent.act_dim).astype(np.float64)
     np.testing.assert_allclose(((actions - mean) / std.numpy()).std(0), 1.0, atol=0.1)  # each dim its std
-    b = prepare_batch(agent, ms, r, std, args)
+    b = prepare_batch(agent, ms, r, std, log_of(std), args)
     s = std.double().numpy()
     expected = (-0.5 * ((actions - mean) / s) ** 2 - np.log(s * math.sqrt(2 * math.pi))).sum(-1)
     np.testing.assert_allclose(b["behavior_lp"].numpy(), expected, rtol=1e-4, atol=1e-3)
     everything = torch.arange(len(actions))
     with torch.no_grad():
-        log_ratio = ppo_ms.minibatch_loss(agent, None, b, everything, None, None, None, std, args)[-1]
+        log_ratio = ppo_ms.minibatch_loss(agent, None, b, everything, None, None, None, args)[-1]
     assert log_ratio.abs().max() < 1e-4
-    update(agent, None, torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5), b, None, std, args, None)
+    update(agent, None, torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5), b, None, args, None)
     assert (agent.actor_logstd.detach().exp() - std).abs().min() > 1e-4  # the std being trained moved
     with torch.no_grad():
-        log_ratio = ppo_ms.minibatch_loss(agent, None, b, everything, None, None, None, std, args)[-1]
-        now = gaussian_logprob(b["actions"], agent.actor_mean(b["nobs"]), agent.actor_logstd.exp())
+        log_ratio = ppo_ms.minibatch_loss(agent, None, b, everything, None, None, None, args)[-1]
+        now = gaussian_logprob(
+            b["actions"], agent.actor_mean(b["nobs"]), agent.actor_logstd.exp(), agent.actor_logstd
+        )
     torch.testing.assert_close(log_ratio, now - b["behavior_lp"], rtol=0, atol=1e-4)
 
 
@@ -2264,13 +2436,11 @@ def test_an_update_moves_the_learned_std_by_the_surrogate_and_the_entropy(
     args = dataclasses.replace(args, std_mode="learned", ent_coef=ent_coef)
     agent = learned_agent(agent, [math.log(0.5)] * 3)  # the std the rollout drew with
     std = agent.actor_logstd.detach().exp()
-    b = prepare_batch(agent, None, r, std, args)
+    b = prepare_batch(agent, None, r, std, log_of(std), args)
     if advantages == "zero":
         b["advantages"] = torch.zeros_like(b["advantages"])
     torch.manual_seed(0)
-    stats = update(
-        agent, None, torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5), b, None, std, args, None
-    )
+    stats = update(agent, None, torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5), b, None, args, None)
     moved = agent.actor_logstd.detach() - math.log(0.5)
     if advantages != "zero":
         assert moved.abs().min() > 1e-4, moved

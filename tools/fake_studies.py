@@ -49,6 +49,7 @@ def write_fake_run(
         "exp_name": exp_name,
         "seed": seed,
         "std_preset": preset,
+        "ms_enabled": exp_name != "ppo",
         "global_step": 3000,
         "final_avg_return": final,
         "best_return": max(returns),

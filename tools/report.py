@@ -2,13 +2,14 @@
 
     python tools/report.py --runs runs --out runs_report [--expect-seeds 10] [--readme PAGE.md] [--no-figures]
     python tools/report.py --runs results/heldout/runs --out results/heldout --design heldout --expect-seeds 5
-    python tools/report.py best-return --runs runs --env-id Hopper-v4
+    python tools/report.py best-return --runs runs --env-id Hopper-v4  # of the runs with MS off
         [--preset standard --exp-name ppo --seed 1]
     python tools/report.py random-return --env-id Hopper-v4 [--episodes 100] [--seed 0]
     python tools/report.py pick-factor --runs results/factor/runs/tuning --env-id Hopper-v4 [--expect-seeds 3]
     python tools/report.py reference-returns --runs results/5m/runs  # ppo_ms.py's REFERENCE_BEST_RETURNS
     python tools/report.py filmstrip runs/<run>/videos/episode-0.mp4 --out results/filmstrip.png [--frames 6]
     python tools/report.py act-check --runs results/5m/runs  # act_check.json beside each agent.pt lacking one
+    python tools/report.py summary [--readme README.md]  # the front page's table of the declared tests
 
 One run (one seed, one agent) is the unit and gives one number per score: its final average training return,
 the area under its learning curve and its noisy-test mean. Groups of 5 or more seeds get an IQM with a

@@ -115,7 +115,7 @@ os.makedirs(run)
 summary = dict(env_id=args["--env-id"], exp_name=args["--exp-name"], seed=seed,
                std_preset=args["--std-preset"], global_step=100, final_avg_return=10.0 * seed,
                best_return=100.0 * seed, ms_active_from_step=None,
-               ms_sample_fraction=0.0, ms_clip_share=0.0, interrupted=False,
+               ms_sample_fraction=0.0, ms_clip_share=0.0, interrupted=False, ms_enabled="--no-ms" not in args,
                ppo_best_return=float(args["--ppo-best-return"]) if "--ppo-best-return" in args else None)
 json.dump(summary, open(os.path.join(run, "summary.json"), "w"))
 open(os.path.join(run, "progress.csv"), "w").write("global_step,episodic_return\\n100,1.0\\n")
@@ -265,6 +265,7 @@ def test_run_all_counts_committed_records_as_finished(tmp_path):
         ms_sample_fraction=0.0,
         ms_clip_share=0.0,
         interrupted=False,
+        ms_enabled=False,
         recorded=True,
     )
     (records / name / "summary.json").write_text(json.dumps(summary))

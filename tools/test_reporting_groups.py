@@ -1,7 +1,9 @@
 """Tests of tools/reporting/groups.py: the best returns ppo_ms.py's thresholds read, and the factor sweep's
 factors and pick."""
 
+import glob
 import os
+import re
 import shutil
 
 import pytest
@@ -39,6 +41,40 @@ def test_best_return_of_one_seed(tmp_path):
     missing = cli("--seed", "4")
     assert missing.returncode == 2 and missing.stderr.startswith("error:") and not missing.stdout
     assert cli("--expect-seeds", "3").stdout.strip() == "80.0" and cli("--expect-seeds", "4").returncode == 2
+
+
+def test_best_return_reads_the_runs_with_ms_off_whatever_their_name(tmp_path):
+    """ppo_ms.py's default names: a --no-ms run is ppo, and one named otherwise still counts; --exp-name,
+    given, narrows to its runs; a PPO_MS run, whatever its name, never counts."""
+    root = tmp_path / "runs"
+    write_fake_run(root, "Hopper-v4", "ppo", 1, 1.0, [1.0, 50.0], [1.0])
+    write_fake_run(root, "Hopper-v4", "mine", 2, 1.0, [1.0, 70.0], [1.0], ms_enabled=False)
+    write_fake_run(root, "Hopper-v4", "ppo_ms", 1, 1.0, [1.0, 999.0], [1.0])
+    write_fake_run(root, "Hopper-v4", "ppo_like", 1, 1.0, [1.0, 888.0], [1.0], ms_enabled=True)
+    runs, _ = load_runs(str(root))
+    assert best_return(runs, "Hopper-v4", "standard") == 70.0
+    assert best_return(runs, "Hopper-v4", "standard", "ppo") == 50.0
+
+    def cli(*flags):
+        return run_report("best-return", "--runs", str(root), "--env-id", "Hopper-v4", *flags)
+
+    assert cli().stdout.strip() == "70.0" and cli("--exp-name", "ppo").stdout.strip() == "50.0"
+    assert cli("--expect-seeds", "2").stdout.strip() == "70.0"
+    refused = cli("--exp-name", "ppo_ms")
+    assert refused.returncode == 2 and "no finished ppo_ms (MS off) run of Hopper-v4" in refused.stderr
+
+
+def test_report_help_lists_every_command_the_pages_document():
+    """Each `tools/report.py <command>` on the README and the results pages is in report.py --help."""
+    pages = [
+        os.path.join(ROOT, "README.md"),
+        *glob.glob(os.path.join(ROOT, "results", "**", "*.md"), recursive=True),
+    ]
+    text = " ".join(" ".join(open(page).read().split()) for page in pages)
+    documented = set(re.findall(r"tools/report\.py ([a-z][a-z-]*)", text))
+    shown = run_report("--help").stdout
+    assert {"summary", "act-check", "filmstrip", "reference-returns"} <= documented
+    assert not [command for command in documented if f"report.py {command}" not in shown]
 
 
 def test_reference_returns_are_the_median_of_each_ppo_runs_best(tmp_path):

@@ -10,18 +10,27 @@ import warnings
 
 from .designs import DESIGNS
 from .front import summary_lines
-from .groups import best_return, factor_runs, groups_of, key_of, picked_factor, reference_returns, seed_ranges
+from .groups import (
+    best_return,
+    factor_runs,
+    groups_of,
+    picked_factor,
+    ppo_runs,
+    reference_returns,
+    seed_ranges,
+)
 from .measures import act_check, filmstrip, random_return
 from .pages import replace_between_markers, report
 from .runs import ReportError, load_runs
 
 
 def group_parser(command):
-    """A sub-command's parser with the flags that pick a group of runs: --runs, --preset, --exp-name."""
+    """A sub-command's parser with the flags that pick a group of runs: --runs, --preset, --exp-name
+    (best-return: every run with MS off by default, whatever its name)."""
     parser = argparse.ArgumentParser(prog=f"report.py {command}")
     parser.add_argument("--runs", default="runs")
     parser.add_argument("--preset", default="standard")
-    parser.add_argument("--exp-name", default="ppo")
+    parser.add_argument("--exp-name", default=None if command == "best-return" else "ppo")
     return parser
 
 
@@ -70,15 +79,16 @@ def point_command(argv):
     runs = load_runs(a.runs)[0]
     if argv[0] == "pick-factor":
         return pick_command(runs, a)
-    have = len({r["seed"] for r in runs if key_of(r) == (a.env_id, a.exp_name, a.preset)})
+    have = len({r["seed"] for r in ppo_runs(runs, a.env_id, a.preset, a.exp_name)})
+    named = "PPO (MS off)" if a.exp_name is None else f"{a.exp_name} (MS off)"
     if have < (a.expect_seeds or 0):
         raise ReportError(
-            f"{have} of {a.expect_seeds} {a.exp_name} runs of {a.env_id} ({a.preset}) finished in {a.runs}"
+            f"{have} of {a.expect_seeds} {named} runs of {a.env_id} ({a.preset}) finished in {a.runs}"
         )
     value = best_return(runs, a.env_id, a.preset, a.exp_name, a.seed)
     if value is None:
         seed = "" if a.seed is None else f" of seed {a.seed}"
-        raise ReportError(f"no finished {a.exp_name} run{seed} of {a.env_id} ({a.preset}) in {a.runs}")
+        raise ReportError(f"no finished {named} run{seed} of {a.env_id} ({a.preset}) in {a.runs}")
     return repr(value)
 
 

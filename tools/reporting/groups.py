@@ -158,14 +158,23 @@ def pick_word(by_factor, ppo):
     return "picked" if all(len(rs) == len(ppo) for rs in by_factor.values()) else "best so far"
 
 
-def best_return(runs, env_id, preset, exp_name, seed=None):
-    """Eq. 5.1's PPO_BestReturn: the best training episode over the group's runs (or of one seed's run)."""
+def ppo_runs(runs, env_id, preset, exp_name=None, seed=None):
+    """Eq. 5.1's PPO runs of env_id and preset: their record has MS off; exp_name and seed, given, narrow."""
+    return [
+        r
+        for r in runs
+        if (r["env_id"], r.get("std_preset"), r.get("ms_enabled")) == (env_id, preset, False)
+        and exp_name in (None, r.get("exp_name"))
+        and seed in (None, r["seed"])
+    ]
+
+
+def best_return(runs, env_id, preset, exp_name=None, seed=None):
+    """Eq. 5.1's PPO_BestReturn: the best training episode over the PPO runs (or of one seed's run)."""
     values = [
         r["best_return"]
-        for r in runs
-        if (r["env_id"], r.get("std_preset"), r.get("exp_name")) == (env_id, preset, exp_name)
-        and r["best_return"] is not None
-        and seed in (None, r["seed"])
+        for r in ppo_runs(runs, env_id, preset, exp_name, seed)
+        if r["best_return"] is not None
     ]
     return max(values) if values else None
 
