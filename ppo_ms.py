@@ -229,7 +229,8 @@ class Agent(nn.Module):
 
 
 def numpy_policy(actor, obs_norm):
-    """Speed code: a numpy copy of obs_norm + a Linear-Tanh stack for the rollout, where both are fixed."""
+    """Speed code: a numpy copy of obs_norm + a Linear-Tanh stack for the rollout, where both are fixed. The
+    plain form, actor(obs_norm(torch.as_tensor(obs))) under no_grad, costs some 35 us more a step (Hopper)."""
     kinds = [type(m) for m in actor]
     if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
         raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
@@ -318,7 +319,7 @@ class RewardScaler:
     def __call__(self, rewards, dones):
         ret = self.ret * self.gamma + rewards
         n = len(rewards)
-        ret_mean = float(ret.sum()) / n  # np.mean's and np.var's arithmetic, without their overhead
+        ret_mean = float(ret.sum()) / n  # np.mean(ret), np.var(ret) written out: the same bits, 12 us less
         ret_var = float(((ret - ret_mean) ** 2).sum()) / n
         self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, ret_mean, ret_var, n)
         ret[dones] = 0.0
@@ -395,16 +396,16 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
     )
     agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
     ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
-    ms_draws = ~use_agent.all(axis=1)  # the steps where MS draws for at least one env
+    ms_draws = ~use_agent.all(axis=1)  # the steps where MS draws for at least one env (speed code:
     for step in range(T):
         r.obs[step] = run.next_obs
         mean = agent_policy(r.obs[step])
-        if ms and ms_draws[step]:  # MS's mean only where MS draws
+        if ms and ms_draws[step]:  # MS's mean only there, not at every step: some 12 us a step saved)
             mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
         action = mean + draw_std * noise[step]
         r.actions[step] = action
-        policy_action = np.minimum(np.maximum(action, -1.0), 1.0)  # np.clip, faster
+        policy_action = np.clip(action, -1.0, 1.0)
         if ms_dataset is not None:  # each env's episode in progress, clipped actions (detail 5)
             ms_dataset.record(run.next_obs, policy_action)
         env_action = to_env_action(policy_action, agent.low, agent.high)
@@ -515,8 +516,9 @@ def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, args):
 
 
 def clip_grad_norms_(param_lists, max_norm):
-    """nn.utils.clip_grad_norm_ on each list of parameters (the agent's, MS's: a norm each, as the method
-    has it), its arithmetic in one pass: the same bits with a third of the calls."""
+    """Speed code: nn.utils.clip_grad_norm_ on each list of parameters (the agent's, MS's: a norm each, as the
+    method has it), its arithmetic in one pass: the same bits, with a third of the calls (the plain form costs
+    some 4% of an eager run's steps per second)."""
     grads = [[p.grad for p in params] for params in param_lists]
     norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
     start = 0
@@ -529,8 +531,7 @@ def clip_grad_norms_(param_lists, max_norm):
 def minibatch_step(agent, ms, optimizer, param_lists, b, idx, ms_batch, args):
     """A step of update(): minibatch_loss, its gradient, a norm clip per net (param_lists), Adam."""
     loss, *parts = minibatch_loss(agent, ms, b, idx, *ms_batch, args)
-    for param in optimizer.param_groups[0]["params"]:  # optimizer.zero_grad() without its overhead
-        param.grad = None
+    optimizer.zero_grad()  # every grad to None
     loss.backward()
     clip_grad_norms_(param_lists, args.max_grad_norm)
     optimizer.step()
@@ -1452,9 +1453,8 @@ def main(argv=None):
     # Silenced, so that bad input prints one line: gymnasium's warning on v4 ids, MuJoCo's on settotalmass
     warnings.filterwarnings("ignore", ".*is out of date", DeprecationWarning)
     warnings.filterwarnings("ignore", "MuJoCo: compiler attribute 'settotalmass'", RuntimeWarning)
-    signal.signal(
-        signal.SIGTERM, lambda signum, frame: sys.exit(143)
-    )  # an exit that tidies, as a shell's code
+    # SIGTERM as an exit (code 143, a shell's): a write it stops removes its .tmp (atomic_save)
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
     try:
         args = parse_args(argv)
         if args.capture_video:

@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import os
+import platform
 import random
 import re
 import shutil
@@ -478,16 +479,25 @@ def test_the_console_says_why_ms_never_activated_and_run_folders_suit_every_file
         ppo_best_return="1e9",
         ms_threshold_factor=0.5,
         run_name=None,
+        total_timesteps=600,  # 2 envs x 64 steps a rollout: 4 of them, 88 steps left over
+        std_decay_freq=128,  # a std a rollout: 0.6, 0.55, 0.5, 0.45
     )
     summary = ppo_ms.train(args)
     (run_dir,) = tmp_path.iterdir()
     assert run_dir.name.startswith("gymnasium.envs.classic_control_Pendulum-v1__ppo_ms__1__")
     out = capsys.readouterr().out.splitlines()
-    assert (
-        out[2] == "MS threshold: 500000000.0, Eq. 5.1 with factor 0.5 on PPO's best 1e+09 (--ppo-best-return)"
-    )
+    assert out[:3] == [
+        "gymnasium.envs.classic_control:Pendulum-v1, PPO_MS, seed 1: 4 iterations x 128 steps = 512 env "
+        "steps (88 dropped: whole rollouts)",
+        "std (Table 1, standard): 0.6, minus 0.05 every 128 steps, floor 0.1",
+        "MS threshold: 500000000.0, Eq. 5.1 with factor 0.5 on PPO's best 1e+09 (--ppo-best-return)",
+    ]
     assert summary["ms_active_from_step"] is None and summary["best_return"] < 0
-    assert out[-3:] == [
+    assert summary["final_std"] == 0.45 == float(load_progress(run_dir)[-1]["std"])
+    assert out[-5:] == [
+        f"run folder: {run_dir}",
+        "training return, the behaviour policy (sampled with std 0.45; once MS is active, 5% of the actions "
+        "from MS):",
         f"  last 10 episodes {summary['final_avg_return']:.1f}, "
         f"best episode {summary['best_return']:.1f} (of {summary['episodes']} episodes)",
         f"MS: never active: best episode {summary['best_return']:.1f} < threshold 500000000.0",
@@ -974,10 +984,10 @@ SIGNAL_IN_A_WRITE = """
 import os, pathlib, signal, sys, torch
 sys.path.insert(0, {here!r})
 import ppo_ms
-target, sig = {target!r}, getattr(signal, {sig!r})
+targets, sig = {target!r}.split(), getattr(signal, {sig!r})
 real_save, real_write = torch.save, pathlib.Path.write_text
 def signalled(path):
-    if str(path).endswith(target + ".tmp"):
+    if any(str(path).endswith(target + ".tmp") for target in targets):
         os.kill(os.getpid(), sig)
 def save(obj, path, *a, **kw):
     real_save(obj, path, *a, **kw)
@@ -995,6 +1005,7 @@ ppo_ms.main(sys.argv[1:])
     [
         ("summary.json", "SIGINT", 130),  # the first one, before the loop: Python's own Ctrl-C
         ("resume.pt", "SIGINT", 130),  # in the loop: train's handler, a first Ctrl-C
+        ("resume.pt agent.pt", "SIGINT", 130),  # the stop's, then a second in the final agent.pt's: it waits
         ("agent.pt", "SIGINT", 0),  # the final records: the run is complete, its test skipped
         ("agent.pt", "SIGTERM", 0),
         ("eval.json", "SIGTERM", 143),  # the test: main's SIGTERM exit
@@ -1022,10 +1033,9 @@ def test_a_stop_in_the_middle_of_a_write_leaves_no_tmp(tmp_path, target, sig, co
     if target == "summary.json":  # stopped in its first record, before any training: that record not made
         assert not (tmp_path / "run" / "summary.json").exists()
         return
-    assert (tmp_path / "run" / "agent.pt").is_file()
-    assert json.loads((tmp_path / "run" / "summary.json").read_text())["interrupted"] == (
-        target == "resume.pt"
-    )
+    assert (tmp_path / "run" / "agent.pt").is_file() and not (tmp_path / "run" / "eval.json").exists()
+    stopped = target.startswith("resume.pt")  # in the loop: the run stopped; else complete, its test skipped
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["interrupted"] == stopped
 
 
 @pytest.mark.parametrize("how", ["resume", "overwrite", "eval-only overwrite"])
@@ -1894,6 +1904,31 @@ def stop_after(monkeypatch, iterations):
     monkeypatch.setattr(ppo_ms, "log_iteration", log_then_stop)
 
 
+def test_the_machine_record_names_the_cpu_the_cores_the_os_and_every_library_version():
+    """Each field found here on its own: /proc/cpuinfo's first model name, the library versions by their
+    distributions' metadata, torch's threads as they are when the record is made."""
+    from importlib.metadata import version
+
+    cpuinfo = open("/proc/cpuinfo").read() if os.path.isfile("/proc/cpuinfo") else ""
+    models = re.findall(r"^model name\s*:\s*(.*?)\s*$", cpuinfo, re.M)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        record = ppo_ms.machine()
+    finally:
+        torch.set_num_threads(threads)
+    libraries = {name: version(name) for name in ("torch", "numpy", "gymnasium", "mujoco", "box2d")}
+    assert record == {
+        "cpu": models[0] if models else platform.processor(),
+        "cores": os.cpu_count(),
+        "os": platform.platform(),
+        "python": platform.python_version(),
+        **libraries,
+        "torch_threads": 2,
+    }
+    assert record["torch"] == torch.__version__ and record["numpy"] == np.__version__ and record["cpu"]
+
+
 def equal_states(a, b):
     """Bit-for-bit equality of nested state: tensors, arrays, numbers and their containers."""
     if isinstance(a, torch.Tensor):
@@ -1925,7 +1960,7 @@ STOPS = ["SIGTERM", "SIGINT", "second SIGINT", "second SIGINT before resume.pt",
 
 
 @pytest.mark.parametrize("stop", STOPS)
-def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monkeypatch, stop):
+def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monkeypatch, capfd, stop):
     """After iteration 3 of 8 (resume.pt every 2), a stop: SIGTERM or Ctrl-C at the end of the iteration,
     or a second Ctrl-C in the middle of the next one (or of the first, before any resume.pt). A Ctrl-C
     after iteration 3's look at the stop request (while its summary.json is written) stops after iteration
@@ -1965,6 +2000,12 @@ def test_every_stop_leaves_a_summary_that_agrees_with_the_folder(tmp_path, monke
         "SIGINT, then another in the records": (384, 384),
     }
     assert (summary["global_step"], summary["resume_step"]) == expected[stop]
+    out, err = capfd.readouterr()  # the console: one answer to the signals, and what the stop left
+    answer = "stopping after this iteration, its records saved; Ctrl-C again stops now"
+    assert err.splitlines().count(answer) == 1, err
+    then = "no resume.pt yet" if summary["resume_step"] is None else f"--resume {run_dir} goes on"
+    assert err.splitlines()[-1] == f"interrupted: agent.pt, summary.json in {run_dir}; {then}"
+    assert f"run folder: {run_dir} (interrupted)" in out.splitlines()
 
 
 def interrupted_run(tmp_path, monkeypatch, iterations=3, **kw):
@@ -2037,6 +2078,26 @@ def test_a_resumed_run_goes_on_with_ms_active_and_every_iteration_once(tmp_path,
     assert summary["resumed_at_steps"] == [384] and summary["global_step"] == 1024
     assert not summary["interrupted"] and summary["ms_active_from_step"] == 128
     assert not (tmp_path / "run" / "resume.pt").exists()  # a finished run's records stay small
+    assert assert_folder_agrees(tmp_path / "run")["resume_step"] is None
+
+
+def test_a_resumed_runs_summary_names_the_resume_pt_it_went_on_from_until_it_saves_another(
+    tmp_path, monkeypatch
+):
+    """A resumed run stopped by a second Ctrl-C in its first update: summary.json is the one written as the
+    process started, and says resume.pt holds step 384 (the file the run was resumed from, still there)."""
+    interrupted_run(tmp_path, monkeypatch)  # resume.pt after iteration 3
+
+    def update_then_two_signals(*a, **kw):
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(ppo_ms, "update", update_then_two_signals)
+    with pytest.raises(SystemExit) as exit_info:
+        ppo_ms.main(["--resume", str(tmp_path / "run"), "--no-progress"])
+    summary = assert_folder_agrees(tmp_path / "run")
+    assert exit_info.value.code == 130 and summary["interrupted"] and summary["resumed_at_steps"] == [384]
+    assert (summary["global_step"], summary["resume_step"]) == (384, 384)
 
 
 def test_resume_refuses_other_flags_and_bad_files_with_one_line(tmp_path, monkeypatch, capsys):

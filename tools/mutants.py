@@ -4,9 +4,9 @@ becomes)]}. Each is a plausible mistake in the file's own terms; its line must b
 
 from mutants_run import RUN_MUTANTS  # the run's groups, a room of their own (tools/ is mutate.py's folder)
 
-LOSS = "loss = pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss"
+LOSS = "loss = pg_loss - args.ent_coef * entropy_of(log_std, agent.act_dim) + args.vf_coef * v_loss"
 V_LOSS = 'new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.clip_vloss'
-PENALTY = 'loss = loss + args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()'
+PENALTY = 'loss = loss + args.penalty_coef * penalty(new_mean, b["actions"][idx])'
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
 MS_LOSS = "ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
@@ -104,8 +104,8 @@ MUTANTS = {
         ),
         (
             "Eq. 4.5: gap against the actions",
-            "((actor_mean - behavior_mean) ** 2).mean()",
-            "((actor_mean - actions) ** 2).mean()",
+            'penalty(actor_mean, b["behavior_mean"])',
+            'penalty(actor_mean, b["actions"])',
         ),
         (
             "Eq. 4.5: drawer's mean swapped",
@@ -153,12 +153,12 @@ MUTANTS = {
         (
             "gradient ascent on the clipped objective",
             LOSS,
-            "loss = -pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss",
+            "loss = -pg_loss - args.ent_coef * entropy_of(log_std, agent.act_dim) + args.vf_coef * v_loss",
         ),
         (
             "the value loss's sign flipped",
             LOSS,
-            "loss = pg_loss - args.ent_coef * entropy_of(std, agent.act_dim) - args.vf_coef * v_loss",
+            "loss = pg_loss - args.ent_coef * entropy_of(log_std, agent.act_dim) - args.vf_coef * v_loss",
         ),
         (
             "the critic trained towards the advantages",
@@ -180,7 +180,7 @@ MUTANTS = {
         (
             "Eq. 4.5: the penalty's sign flipped",
             PENALTY,
-            'loss = loss - args.penalty_coef * ((new_mean - b["actions"][idx]) ** 2).mean()',
+            'loss = loss - args.penalty_coef * penalty(new_mean, b["actions"][idx])',
         ),
         ("no gradient clipping", "clip_grad_norms_(param_lists, args.max_grad_norm)", "pass"),
         ("MS's gradient not clipped", "param_lists.append(list(ms.parameters()))", "pass"),
@@ -194,18 +194,18 @@ MUTANTS = {
         (
             "learned std: the entropy's sign flipped",
             LOSS,
-            "loss = pg_loss + args.ent_coef * entropy_of(std, agent.act_dim) + args.vf_coef * v_loss",
+            "loss = pg_loss + args.ent_coef * entropy_of(log_std, agent.act_dim) + args.vf_coef * v_loss",
         ),
         (
             "learned std: a denominator at the std being trained, not the rollout's",
             'new_logprob, b["behavior_lp"][idx], mb_advantages, args.clip_coef',
-            'new_logprob, gaussian_logprob(b["actions"][idx], b["behavior_mean"][idx], std), mb_advantages,'
-            " args.clip_coef",
+            'new_logprob, gaussian_logprob(b["actions"][idx], b["behavior_mean"][idx], std, log_std),'
+            " mb_advantages, args.clip_coef",
         ),
         (
             "learned std: the ratio's numerator at the rollout's std, not the one being trained",
-            "std = std if agent.actor_logstd is None else agent.actor_logstd.exp()",
-            "std = std",
+            "std, log_std = agent.actor_logstd.exp(), agent.actor_logstd",
+            "pass",
         ),
         (
             "learned std: the log-std left out of Adam and agent.pt (not a parameter)",
@@ -294,8 +294,10 @@ MUTANTS = {
         ),
         (
             "SIGTERM's handler restored only when the loop ends normally",
-            "finally:  # whatever ends the loop, the caller's handlers come back",
-            "else:  # whatever ends the loop, the caller's handlers come back",
+            "    finally:\n        for signum, handler in handlers.items():\n"
+            "            signal.signal(signum, handler)",
+            "    except BaseException:\n        raise\n    for signum, handler in handlers.items():\n"
+            "        signal.signal(signum, handler)",
         ),
         # nothing lost: --resume, the run folder, the test's records
         ("a resume forgets Adam's moments", 'self.optimizer.load_state_dict(state["optimizer"])', "pass"),

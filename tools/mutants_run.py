@@ -72,9 +72,9 @@ RUN_MUTANTS = {
         ),
         (
             "a stop asked after the look at it ends the run unsaved (the stop flag read twice)",
-            "                break\n            bar.update(batch_size)",
-            "                pass\n            if stop:\n"
-            "                break\n            bar.update(batch_size)",
+            "                    break\n                bar.update(batch_size)",
+            "                    pass\n                if stop:\n"
+            "                    break\n                bar.update(batch_size)",
         ),
         ("a second Ctrl-C waits for the iteration's end", "raise KeyboardInterrupt", "stop.append(signum)"),
         (
@@ -106,7 +106,7 @@ RUN_MUTANTS = {
         ),
         (
             "a flag tyro cannot read prints tyro's box",
-            'raise UsageError(" ".join(message) + " (see --help)") from None',
+            'raise UsageError(tyro_message(box.getvalue()) + " (see --help)") from None',
             "raise",
         ),
         (
@@ -154,9 +154,9 @@ RUN_MUTANTS = {
             "lr = torch.tensor(3e-4, dtype=torch.float64)",
         ),
         (
-            "compiled: the std of the warm-up, not the rollout's",
-            "numbers = (torch.as_tensor(std), lr,",
-            "numbers = (torch.as_tensor(0.5), lr,",
+            "compiled: the first batch's std and data at every update, not the rollout's",
+            "if b is not self.batch:",
+            "if self.batch is None:",
         ),
         (
             "compiled: the update silently eager",
@@ -190,5 +190,133 @@ RUN_MUTANTS = {
             'given["compile"] = args.compile',
         ),
         ("a process's mode not recorded", "run.compiled_by_process.append(args.compile)", "pass"),
+    ],
+    # summary.json after each kind of stop and after a resume, each window of a stop, the machine record,
+    # the console's first and last lines: run against their tests (RECORDS in mutate.py)
+    "ppo_ms.py (summary, windows, machine, console)": [
+        (
+            "summary.json names the step of now as resume.pt's",
+            'summary["resume_step"] = resume_step',
+            'summary["resume_step"] = run.global_step',
+        ),
+        (
+            "a resumed run's summary says no resume.pt until it saves one",
+            "resume_step = resumed_step  # the step resume.pt holds",
+            "resume_step = None  # the step resume.pt holds",
+        ),
+        ("a finished run's summary names the resume.pt it deleted", "            resume_step = None", "pass"),
+        (
+            "summary.json's final_std left out",
+            'summary["final_std"] = last_std',
+            'summary["final_std"] = None',
+        ),
+        ("summary.json's final_std the first rollout's", 'last_std = row["std"]', "pass"),
+        (
+            "the warm-up's seconds not recorded",
+            'summary["compile_warmup_s"] = None if warmup_s is None else round(warmup_s, 2)',
+            'summary["compile_warmup_s"] = None',
+        ),
+        (
+            "an iteration's summary.json says the run is complete",
+            "summary = save_summary(interrupted=True)  # after progress.csv's row and resume.pt",
+            "summary = save_summary(interrupted=False)  # after progress.csv's row and resume.pt",
+        ),
+        (
+            "a stop never ends the loop",
+            "interrupted = bool(stop)  # one look",
+            "interrupted = False  # one look",
+        ),
+        ("a stopped write leaves its .tmp", 'Path(f"{path}.tmp").unlink(missing_ok=True)', "pass"),
+        (
+            "SIGTERM kills the process in the middle of a write",
+            "signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))",
+            "pass",
+        ),
+        (
+            "--resume and --overwrite of a run leave a kill -9's .tmp",
+            "    if args.resume or args.overwrite:\n        remove_leftovers(run_dir)",
+            "    if False:\n        remove_leftovers(run_dir)",
+        ),
+        (
+            "--eval-only --overwrite leaves a kill -9's .tmp",
+            "    if args.overwrite:\n        remove_leftovers(run_dir)",
+            "    if False:\n        remove_leftovers(run_dir)",
+        ),
+        (
+            "a stop during the final records still runs the test",
+            "elif args.eval_episodes and not stop:",
+            "elif args.eval_episodes:",
+        ),
+        (
+            "a second Ctrl-C in the final records stops them (no agent.pt)",
+            "        writing_records = True  # the final records",
+            "        writing_records = False  # the final records",
+        ),
+        (
+            "a Ctrl-C is not answered until the iteration ends",
+            "            os.write(2, b",
+            "            0 and os.write(2, b",
+        ),
+        (
+            "every signal is answered",
+            "if not stop:  # at once, by os.write",
+            "if True:  # at once, by os.write",
+        ),
+        (
+            "the machine record's cpu is platform's guess",
+            '"cpu": models[0] if models else platform.processor()',
+            '"cpu": platform.processor()',
+        ),
+        ("the machine record's cores wrong", '"cores": os.cpu_count()', '"cores": 1'),
+        (
+            "the machine record's os is only the system's name",
+            "os=platform.platform()",
+            "os=platform.system()",
+        ),
+        (
+            "the machine record's python is the build string",
+            "python=platform.python_version()",
+            "python=sys.version",
+        ),
+        (
+            "the machine record leaves Box2D out",
+            '("torch", "numpy", "gymnasium", "mujoco", "box2d")',
+            '("torch", "numpy", "gymnasium", "mujoco")',
+        ),
+        (
+            "the machine record's torch threads the default",
+            '"torch_threads": torch.get_num_threads()',
+            '"torch_threads": 1',
+        ),
+        (
+            "the start line counts one env's steps a rollout",
+            "iterations x {batch_size} steps",
+            "iterations x {args.num_steps} steps",
+        ),
+        (
+            "the start line's dropped steps counted for one env",
+            "unspent = args.total_timesteps - steps",
+            "unspent = args.total_timesteps - num_iterations * args.num_steps",
+        ),
+        (
+            "the end line counts env steps as episodes",
+            "(of {s['episodes']} episodes)",
+            "(of {s['global_step']} episodes)",
+        ),
+        (
+            "the interrupted line offers a --resume with no resume.pt",
+            'then = f"--resume {run_dir} goes on" if resume_step is not None else "no resume.pt yet"',
+            'then = f"--resume {run_dir} goes on"',
+        ),
+        (
+            "the end lines do not say the run was interrupted",
+            '(" (interrupted)" if s["interrupted"] else "")',
+            '("")',
+        ),
+        (
+            "a --no-ms run's default name says ppo_ms",
+            '("ppo_ms" if args.ms else "ppo")',
+            '("ppo_ms")',
+        ),
     ],
 }

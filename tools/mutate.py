@@ -1,11 +1,12 @@
 """Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, tools/reporting/,
 declared_tests.py or run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
-141 mutants (tools/mutants.py; the run's groups in tools/mutants_run.py): 80 in ppo_ms.py (Eq. 4.1-4.5,
+169 mutants (tools/mutants.py; the run's groups in tools/mutants_run.py): 80 in ppo_ms.py (Eq. 4.1-4.5,
 Dataset_MS, GAE and bootstrapping, the scalers, the update's arithmetic, the learned std, the flags' checks,
 the saved agent, the noisy test, and --resume, the run folder and the test's records), 28 more in its stops,
 --resume and records run against those tests (the CLI and signal ones too), 17 in --compile's one-call step
-and its resumes run against --compile's tests, 11 in tools/reporting/, 4 in declared_tests.py, 1 in
-run_all.sh.
+and its resumes run against --compile's tests, 28 in summary.json after each stop and resume, the windows
+of a stop, the machine record and the console's lines run against theirs, 11 in tools/reporting/, 4 in
+declared_tests.py, 1 in run_all.sh.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
     python tools/mutate.py --only 3 7                           # some of them
@@ -63,10 +64,16 @@ STOPS = (
 )
 # The tests of --compile: its one-call step, its resumes across modes, its fallback and its error line
 COMPILE = "compile or resumes_in_the_mode or warm_up"
+# The tests of summary.json, the windows of a stop, the machine record and the console's lines
+RECORDS = (
+    "every_stop or middle_of_a_write or kill_9 or resumed_run or machine_record or never_activated or "
+    "sigint_keeps or no_ms_runs_default or compiled_runs_of_one_seed or end_to_end"
+)
 TESTS = {
     "ppo_ms.py": ["-k", SLOW, "test_ppo_ms.py"],
     "ppo_ms.py (stops, resume, records)": ["-k", STOPS, "test_ppo_ms.py"],
     "ppo_ms.py (--compile)": ["-k", COMPILE, "test_ppo_ms.py"],
+    "ppo_ms.py (summary, windows, machine, console)": ["-k", RECORDS, "test_ppo_ms.py"],
     **dict.fromkeys([path for path in MUTANTS if path.startswith("tools/")], TOOLING_TESTS),
     "run_all.sh": ["tools/test_report.py"],
 }
