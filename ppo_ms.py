@@ -62,20 +62,20 @@ TRACKING_CAMERA = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "Swimmer", "Walke
 
 # ----------------------------------------------------------------------------- the maths
 def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
-    """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps."""
+    """Fig. 2 / Table 1: a fixed std, lowered by decay_rate every decay_freq env steps; rounded to 6 places,
+    so that 0.6 - 0.05 is 0.55 (in floats it is 0.5499999...)."""
     return max(std_min, round(std_init - decay_rate * (step // decay_freq), 6))
 
 
 def threshold_ms(best_return, factor):
-    """Eq. 5.1: factor * best for best >= 0; never above best when best < 0. Where best_return comes from
-    (--ppo-best-return, the built-in table, this run's best in dynamic mode): fixed_threshold, run section."""
+    """Eq. 5.1: best - (1 - factor) |best|, which is factor * best for best >= 0 and below best for best < 0.
+    best_return (--ppo-best-return, the built-in table) is picked by fixed_threshold, after the divider."""
     return best_return - (1.0 - factor) * abs(best_return)
 
 
-# std and log_std: a number (Table 1's std and math.log of it) or a tensor of one per action dim (a learned
-# std: the log-std parameter and its exp); both are given, so that no log is taken of an exp
 def gaussian_logprob(action, mean, std, log_std):
-    """log N(action; mean, std^2 I), summed over action dims."""
+    """log N(action; mean, std^2 I), summed over action dims. std and log_std: numbers (Table 1's std and its
+    math.log) or tensors of one per action dim (a learned std: its exp and the log-std parameter itself)."""
     z = (action - mean) / std
     return (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
@@ -127,14 +127,16 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
 
 
 def penalty(actor_mean, actions):
-    """Eq. 4.5's L^E: the actor's means against the behaviour actions (against the behaviour policy's
-    means: its std-free part, detail 11)."""
+    """Eq. 4.5's L^E: the mean squared gap between the actor's means and `actions`. update() logs it twice:
+    against the behaviour actions (L^E), and against the means that drew them, which leaves out the noise
+    the std adds to the actions (detail 11)."""
     return ((actor_mean - actions) ** 2).mean()
 
 
 def compute_gae(rewards, values, next_values, dones, gamma, gae_lambda):
-    """GAE over [T, N] arrays; dones[t] cuts the sum. next_values[t] is V of the state step t reached: the
-    caller (prepare_batch) sets it to 0 where that state is terminal, to V(final state) at a time limit."""
+    """GAE over [T, N] arrays; returns (advantages, returns = advantages + values). dones[t]: step t ended its
+    episode, so step t + 1's advantage is not carried back into step t (CleanRL's nextnonterminal).
+    next_values[t]: V of the state step t reached, 0 if terminal, V(final state) at a time limit."""
     advantages = np.zeros_like(rewards)
     last = np.zeros_like(rewards[0])
     for t in reversed(range(len(rewards))):
@@ -148,8 +150,8 @@ def perturb_state(state, rng, noise):
     """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
     if noise == "none":
         return state
-    # Both noises are drawn for every row, the unused one dropped: the generator then advances alike whatever
-    # `mixed` picks, so the add, mul and mixed tests of one seed take the same numbers
+    # Both noises are drawn for every row and the unused one dropped, so that the numbers a row's noise gets
+    # do not depend on which noise was picked for it or for the rows before it
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
     if noise == "mixed":
@@ -192,7 +194,8 @@ class ObsNormalizer(nn.Module):
 
 
 def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
-    """Sec. 4: three Linear layers (64-64 hidden), a Tanh after each but the critic's output."""
+    """Sec. 4: three Linear layers (64-64 hidden), a Tanh after each but the critic's output (the actor's last
+    Tanh is the paper's; CleanRL's actor has none)."""
 
     def linear(n_in, n_out, std=math.sqrt(2)):
         layer = nn.Linear(n_in, n_out)
@@ -229,8 +232,9 @@ class Agent(nn.Module):
 
 
 def numpy_policy(actor, obs_norm):
-    """Speed code: a numpy copy of obs_norm + a Linear-Tanh stack for the rollout, where both are fixed. The
-    plain form, actor(obs_norm(torch.as_tensor(obs))) under no_grad, costs some 35 us more a step (Hopper)."""
+    """Speed code: the rollout's means, computed in numpy from copies of obs_norm and of the actor's Linear
+    layers (actor[::2]; each is followed by a Tanh). The copies hold because neither net changes during a
+    rollout (detail 3). The plain form, Agent.mean_action under no_grad, costs 35 us more a step (Hopper)."""
     kinds = [type(m) for m in actor]
     if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
         raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
@@ -261,7 +265,8 @@ class MSDataset:
         return self.num_pairs
 
     def record(self, states, actions):
-        """One step of every env: the states acted on and the actions taken (not modified later)."""
+        """One step of every env: the states acted on and the actions taken (stored without a copy: the
+        rollout hands new arrays at every step)."""
         for (ep_states, ep_actions), state, action in zip(self.current, states, actions):
             ep_states.append(state)
             ep_actions.append(action)
@@ -322,7 +327,7 @@ class RewardScaler:
         ret_mean = float(ret.sum()) / n  # np.mean(ret), np.var(ret) written out: the same bits, 12 us less
         ret_var = float(((ret - ret_mean) ** 2).sum()) / n
         self.mean, self.var, self.count = merge_moments(self.mean, self.var, self.count, ret_mean, ret_var, n)
-        ret[dones] = 0.0
+        ret[dones] = 0.0  # after the statistics took this step's return, as gymnasium's NormalizeReward
         self.ret = ret
         return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)
 
@@ -351,13 +356,14 @@ class RunState:
     returns: list = field(default_factory=list)  # of every episode that ended, in order
     ms_trained: bool = False  # MS has had at least one update (detail 7)
     ms_active_from: int | None = None  # the env step MS first drew actions at
-    best_avg_return: float = -math.inf  # the best 10-episode training return (--save-best)
     # Table 4's counts from the iteration MS became active on: actions drawn, and of them by MS;
     # clipped samples (over all epochs and minibatches), and of them MS-drawn
     actions_since_active: int = 0
     ms_drawn: int = 0
     clipped: int = 0
     clipped_ms: int = 0
+    # The run's own bookkeeping, for its records and --resume, not the method's
+    best_avg_return: float = -math.inf  # the best 10-episode training return (--save-best)
     seconds: dict = field(default_factory=lambda: {"rollout": 0.0, "update": 0.0})
     wall_s: float = 0.0  # the run's time so far, over every process that trained it
     resumed_at: list = field(default_factory=list)  # the steps it was resumed from
@@ -378,14 +384,18 @@ class Rollout:
     last_obs: np.ndarray | None = None  # the state after the last step
 
 
-def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
-    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (ms None: inactive)."""
+def collect_rollout(envs, agent, acting_ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
+    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (acting_ms None: MS off)."""
     T, N = args.num_steps, len(envs)
+    # A threshold given as --ms-threshold is fixed: it wins over dynamic mode, as over every other source
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
-    # Eq. 4.2: the drawing policy per env and step from MS's own generator; eps from the main one
+    # Fig. 2's eps from the main generator, all T steps' at once (CleanRL draws each step's at that step)
     noise = torch.randn((T, N, agent.act_dim)).numpy()
-    draw_std = std.numpy() if torch.is_tensor(std) else std  # a learned std (a tensor) as numpy, as the means
-    use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy() if ms else np.ones((T, N), bool)
+    draw_std = std.numpy() if torch.is_tensor(std) else std  # a tensor if learned: numpy, like the means
+    acting = acting_ms is not None
+    use_agent = np.ones((T, N), bool)  # the agent draws every action while MS is inactive
+    if acting:  # Eq. 4.2: the drawing policy per env and step, from MS's own generator
+        use_agent = (torch.rand((T, N), generator=ms_rng) < args.ms_p).numpy()
     r = Rollout(
         obs=np.zeros((T, N, agent.obs_dim), np.float32),
         actions=np.zeros((T, N, agent.act_dim), np.float32),
@@ -395,12 +405,12 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
         use_agent=use_agent,
     )
     agent_policy = numpy_policy(agent.actor_mean, agent.obs_norm)
-    ms_policy = numpy_policy(ms, agent.obs_norm) if ms else None
-    ms_draws = ~use_agent.all(axis=1)  # the steps where MS draws for at least one env (speed code:
+    ms_policy = numpy_policy(acting_ms, agent.obs_norm) if acting else None
+    ms_draws = ~use_agent.all(axis=1)  # the steps where MS draws for at least one env
     for step in range(T):
         r.obs[step] = run.next_obs
         mean = agent_policy(r.obs[step])
-        if ms and ms_draws[step]:  # MS's mean only there, not at every step: some 12 us a step saved)
+        if acting and ms_draws[step]:  # speed code: MS's mean only at those steps (at all: 12 us more a step)
             mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
         action = mean + draw_std * noise[step]
@@ -420,7 +430,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
             if trunc[i] and not term[i]:  # a time limit: keep the final state to bootstrap its value
                 r.truncated_final[(step, i)] = final_obs[i]
             run.returns.append(run.ep_return[i])
-            if writer:  # at env i's own step: the envs of a step are stepped one after the other
+            if writer:  # at step global_step + i: two episodes that end in the same step get distinct points
                 writer.add_scalar("charts/episodic_return", run.ep_return[i], run.global_step + i)
                 writer.add_scalar("charts/episodic_length", run.ep_length[i], run.global_step + i)
             if ms_dataset is not None:
@@ -437,7 +447,7 @@ def collect_rollout(envs, agent, ms, ms_dataset, reward_scaler, run, std, args, 
 
 
 @torch.no_grad()
-def prepare_batch(agent, ms, rollout, std, log_std, args):
+def prepare_batch(agent, acting_ms, rollout, std, log_std, args):
     """The rollout as flat tensors with values, GAE and the behaviour policy, in one batched pass; std and
     log_std: the rollout's."""
     T, N = rollout.rewards.shape
@@ -447,7 +457,7 @@ def prepare_batch(agent, ms, rollout, std, log_std, args):
 
     def value_of(raw_obs):
         nobs = agent.obs_norm(flat_tensor(raw_obs, -1, agent.obs_dim))
-        return agent.critic(nobs).double().numpy()[:, 0]
+        return agent.critic(nobs).double().numpy()[:, 0]  # float64, as GAE's rewards
 
     b = {
         "obs": flat_tensor(rollout.obs, T * N, -1),
@@ -473,12 +483,14 @@ def prepare_batch(agent, ms, rollout, std, log_std, args):
     b["advantages"] = flat_tensor(advantages, -1)
     b["returns"] = flat_tensor(returns, -1)
     b["values"] = flat_tensor(values, -1)
-    # Eq. 4.3: the denominator is the behaviour policy's density (PPO's old policy while MS is off)
-    if ms is None:
+    # Eq. 4.3: the denominator is the density of the behaviour policy (PPO's old policy while MS is off),
+    # computed in torch from the stored actions; behavior_mean, the mean that drew each action, is for
+    # update()'s log of Eq. 4.5
+    if acting_ms is None:
         b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std, log_std)
         b["behavior_mean"] = agent_mean
     else:
-        ms_mean = ms(b["nobs"])
+        ms_mean = acting_ms(b["nobs"])
         b["behavior_lp"] = behavior_logprob(
             b["actions"], agent_mean, ms_mean, std, log_std, args.ms_p, ~b["ms_drawn"], args.behavior_logprob
         )
@@ -486,14 +498,16 @@ def prepare_batch(agent, ms, rollout, std, log_std, args):
     return b
 
 
-def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, args):
+def minibatch_loss(agent, ms, b, idx, ms_nobs, ms_actions, ms_idx, args):
     """Eq. 3.4 with the ratio of Eq. 4.3-4.4 on minibatch `idx` of the batch, plus Eq. 4.1's MS loss on pairs
     `ms_idx` of Dataset_MS (ms None: no MS update). Returns (loss, pg_loss, v_loss, ms_loss, log_ratio)."""
     nobs = b["nobs"][idx]
     new_mean = agent.actor_mean(nobs)
     new_value = agent.critic(nobs).view(-1)
-    std, log_std = b["std"], b["log_std"]  # the ratio's numerator: the rollout's fixed std,
-    if agent.actor_logstd is not None:  # or, learned, the one being trained (the denominator: the rollout's)
+    # The ratio's numerator: with Table 1's std, the rollout's std; with a learned std, the std being
+    # trained. The denominator (b["behavior_lp"]) always has the rollout's
+    std, log_std = b["std"], b["log_std"]
+    if agent.actor_logstd is not None:
         std, log_std = agent.actor_logstd.exp(), agent.actor_logstd
     new_logprob = gaussian_logprob(b["actions"][idx], new_mean, std, log_std)
     mb_advantages = b["advantages"][idx]
@@ -510,15 +524,15 @@ def minibatch_loss(agent, ms, b, idx, ms_states, ms_actions, ms_idx, args):
         loss = loss + args.penalty_coef * penalty(new_mean, b["actions"][idx])
     ms_loss = None
     if ms is not None:  # Eq. 4.1, Alg. 1's update(MS, Dataset_MS): MSE to the stored actions (detail 5)
-        ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
+        ms_loss = ((ms(ms_nobs[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()
         loss = loss + ms_loss  # disjoint parameters: one backward gives both gradients
     return loss, pg_loss, v_loss, ms_loss, log_ratio
 
 
 def clip_grad_norms_(param_lists, max_norm):
-    """Speed code: nn.utils.clip_grad_norm_ on each list of parameters (the agent's, MS's: a norm each, as the
-    method has it), its arithmetic in one pass: the same bits, with a third of the calls (the plain form costs
-    some 4% of an eager run's steps per second)."""
+    """Speed code: bit for bit what nn.utils.clip_grad_norm_ called once per list gives (the agent's
+    parameters, MS's: each net clipped by its own norm), in a third of the calls. The plain form slows an
+    eager run by some 4%."""
     grads = [[p.grad for p in params] for params in param_lists]
     norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
     start = 0
@@ -545,11 +559,11 @@ def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_
     minibatch_size = batch_size // args.num_minibatches
     clipped = torch.zeros(2)  # clipped samples drawn by [agent, MS], over all epochs
     train_ms = ms is not None and len(ms_dataset) > 0
-    ms_states = ms_actions = ms_idx = ms_loss = None
+    ms_nobs = ms_actions = ms_idx = ms_loss = None
     param_lists = [list(agent.parameters())]
     if train_ms:
-        ms_states, ms_actions = ms_dataset.tensors()  # raw states, as stored:
-        ms_states = agent.obs_norm(ms_states)  # normalised as the batch's are, by the normaliser of now
+        ms_states, ms_actions = ms_dataset.tensors()  # Dataset_MS keeps raw states
+        ms_nobs = agent.obs_norm(ms_states)  # normalised like the batch's, by the normaliser of now
         param_lists.append(list(ms.parameters()))
     epochs_run = 0  # all K, unless --target-kl stops them
     for _ in range(args.update_epochs):
@@ -558,13 +572,15 @@ def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_
         epoch_log_ratio = torch.empty(batch_size)
         for start in range(0, batch_size, minibatch_size):
             idx = perm[start : start + minibatch_size]
-            if train_ms:  # MS's minibatch from its own generator (detail 6)
-                ms_idx = torch.randint(len(ms_states), (minibatch_size,), generator=ms_rng)
-            ms_batch = (ms_states, ms_actions, ms_idx)
+            # MS's minibatch: with replacement (Dataset_MS may be smaller), its own generator (detail 6)
+            if train_ms:
+                ms_idx = torch.randint(len(ms_nobs), (minibatch_size,), generator=ms_rng)
+            ms_batch = (ms_nobs, ms_actions, ms_idx)
             pg_loss, v_loss, ms_loss, log_ratio = step_fn(
                 agent, ms if train_ms else None, optimizer, param_lists, b, idx, ms_batch, args
             )
             epoch_log_ratio[idx] = log_ratio.detach()
+        # CleanRL's approximate KL, over the whole epoch's log-ratios (CleanRL's: its last minibatch's)
         kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)
         clipped += epoch_clipped
         if args.target_kl is not None and kl > args.target_kl:
@@ -575,7 +591,7 @@ def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_
     n_ms = int(b["ms_drawn"].sum())
     n_clipped_agent, n_clipped_ms = clipped.tolist()
     agent_samples = epochs_run * (batch_size - n_ms)  # agent-drawn samples over the epochs run
-    return {
+    return {  # the losses: the last minibatch's, as CleanRL logs them
         "policy_loss": pg_loss.item(),
         "value_loss": v_loss.item(),
         "entropy": float(entropy_of(b["log_std"], act_dim)),  # at the std that drew the rollout
@@ -595,7 +611,8 @@ def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_
 
 @dataclass
 class Learner:
-    """What a run trains and draws from, besides the global generators (the agent's)."""
+    """The nets, their optimizer, Dataset_MS, the reward scaler and MS's generator (the agent draws from the
+    global ones); state() and load_state() are resume.pt's part (--resume, after the divider)."""
 
     agent: Agent
     ms: nn.Sequential | None
@@ -651,7 +668,7 @@ def make_learner(args, obs_dim, act_dim, low, high):
             ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
         params += list(ms.parameters())
     # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
-    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel
     ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     return Learner(agent, ms, optimizer, ms_dataset, reward_scaler, ms_rng)
@@ -663,6 +680,7 @@ TAG_GROUPS = {
     "losses": "policy_loss value_loss entropy approx_kl agent_clip_fraction penalty penalty_mean_gap",
     "ms": "ms_active ms_threshold ms_dataset_pairs ms_loss ms_sample_fraction ms_clip_share",
 }
+# A column's tag: its group, then its name without "ms_" (ms_loss: ms/loss; penalty: losses/penalty)
 TAGS = {k: f"{group}/{k.removeprefix('ms_')}" for group, keys in TAG_GROUPS.items() for k in keys.split()}
 TAGS["sps"] = "charts/SPS"
 
@@ -679,12 +697,12 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
     fixed = agent.actor_logstd is None
     std = std_schedule(run.global_step, *std_params(args)) if fixed else agent.actor_logstd.detach().exp()
     log_std = math.log(std) if fixed else agent.actor_logstd.detach().clone()
-    # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5, detail 7)
+    # Alg. 1 "check model-support conditions": Dataset_MS non-empty and MS trained (Sec. 5). MS trains (ms,
+    # in update) from the first update that finds an episode in Dataset_MS; it acts (acting_ms, here) from
+    # the iteration after, and then stays active (detail 7)
     ms_active = run.ms_trained
     if ms_active and run.ms_active_from is None:
         run.ms_active_from = run.global_step
-    # MS acts (acting_ms: the rollout and its behaviour density) once trained; it trains (ms, in update) from
-    # the first update with an episode in Dataset_MS: so it trains an update before it first acts
     acting_ms = ms if ms_active else None
     # Alg. 1, phase 1: act with the mixture, step, store the replay buffer and Dataset_MS
     episodes_before = len(run.returns)
@@ -713,8 +731,8 @@ def run_iteration(iteration, num_iterations, envs, learner, run, args, writer):
         "learning_rate": lr,
         "ms_active": int(ms_active),
         "ms_threshold": run.threshold,
-        "ms_dataset_pairs": len(ms_dataset or ()),
-        **{k: stats[k] for k in TAGS if k in stats},
+        "ms_dataset_pairs": 0 if ms_dataset is None else len(ms_dataset),
+        **{k: stats[k] for k in TAGS if k in stats},  # update()'s statistics that progress.csv logs
     }
 
 

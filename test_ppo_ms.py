@@ -1041,16 +1041,17 @@ def test_a_stop_in_the_middle_of_a_write_leaves_no_tmp(tmp_path, target, sig, co
 @pytest.mark.parametrize("how", ["resume", "overwrite", "eval-only overwrite"])
 def test_a_tmp_that_a_kill_9_left_is_removed_by_the_next_resume_or_overwrite(tmp_path, monkeypatch, how):
     """A kill -9 in atomic_save leaves a half-written .tmp beside its record: the next --resume of the run,
-    or --overwrite of its folder (a training's, a test's), removes it."""
+    or --overwrite of its folder (a training's, a test's), removes it, also one of a record it does not write
+    again (agent_best.pt without --save-best, the clean test's)."""
     folder = ["--output-dir", str(tmp_path), "--run-name", "run"]
     if how == "eval-only overwrite":
         ppo_ms.train(tiny_args(tmp_path, ms=False, run_name="trained"))
         again = ["--eval-only", "--checkpoint", str(tmp_path / "trained"), "--eval-episodes", "1", *folder]
         ppo_ms.main(again)
-        left, again = ["eval.json.tmp"], [*again, "--overwrite"]
+        left, again = ["eval.json.tmp", "eval_clean.json.tmp"], [*again, "--overwrite"]
     else:
         interrupted_run(tmp_path, monkeypatch)  # tmp_path/run: resume.pt after iteration 3
-        left = ["summary.json.tmp", "resume.pt.tmp", "agent.pt.tmp"]
+        left = ["summary.json.tmp", "resume.pt.tmp", "agent.pt.tmp", "agent_best.pt.tmp"]
         again = ["--resume", str(tmp_path / "run"), "--no-progress"]
         if how == "overwrite":
             again = [*folder, "--overwrite", "--no-ms", "--no-progress", "--eval-episodes", "0"]

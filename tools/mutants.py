@@ -9,7 +9,7 @@ V_LOSS = 'new_value, b["values"][idx], b["returns"][idx], args.clip_coef, args.c
 PENALTY = 'loss = loss + args.penalty_coef * penalty(new_mean, b["actions"][idx])'
 SCALED = "return (rewards / math.sqrt(self.var + 1e-8)).clip(-10.0, 10.0)"
 NUMPY_NORM = "x = np.clip((raw_obs - mean) * scale, -10.0, 10.0) if obs_norm.enabled else raw_obs"
-MS_LOSS = "ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
+MS_LOSS = "ms_loss = ((ms(ms_nobs[ms_idx]) - ms_actions[ms_idx]) ** 2).mean()"
 PPO_VALUES = '    x = values_of(groups, (env, "ppo", preset), unit_score)'
 MUTANTS = {
     "ppo_ms.py": [
@@ -49,12 +49,12 @@ MUTANTS = {
         (
             "Eq. 4.1: MS's targets shuffled",
             MS_LOSS,
-            "ms_loss = ((ms(ms_states[ms_idx]) - ms_actions[ms_idx.flip(0)]) ** 2).mean()",
+            "ms_loss = ((ms(ms_nobs[ms_idx]) - ms_actions[ms_idx.flip(0)]) ** 2).mean()",
         ),
         (
             "Eq. 4.1: MS's target sign flipped",
             MS_LOSS,
-            "ms_loss = ((ms(ms_states[ms_idx]) + ms_actions[ms_idx]) ** 2).mean()",
+            "ms_loss = ((ms(ms_nobs[ms_idx]) + ms_actions[ms_idx]) ** 2).mean()",
         ),
         (
             "Dataset_MS stores unclipped actions",

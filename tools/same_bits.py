@@ -49,6 +49,9 @@ NOT_COMPARED = {
     "std_mode",
     "ent_coef",
     "final_std",
+    # a --no-ms run's default name is ppo now (ppo_ms before), and --compile's warm-up seconds (null eager)
+    "exp_name",
+    "compile_warmup_s",
 }
 
 
