@@ -68,8 +68,8 @@ def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
 
 
 def threshold_ms(best_return, factor):
-    """Eq. 5.1: best - (1 - factor) |best|, which is factor * best for best >= 0 and below best for best < 0.
-    best_return (--ppo-best-return, the built-in table) is picked by fixed_threshold, after the divider."""
+    """Eq. 5.1, factor * best, written as best - (1 - factor) |best|: the same for best >= 0, and for best < 0
+    below best, not above it (factor * best would be). fixed_threshold, after the divider, picks best."""
     return best_return - (1.0 - factor) * abs(best_return)
 
 
@@ -194,8 +194,8 @@ class ObsNormalizer(nn.Module):
 
 
 def make_mlp(obs_dim, out_dim, out_std, tanh_out, generator=None):
-    """Sec. 4: three Linear layers (64-64 hidden), a Tanh after each but the critic's output (the actor's last
-    Tanh is the paper's; CleanRL's actor has none)."""
+    """Sec. 4: three Linear layers (64-64 hidden), a Tanh after every one but the critic's last (the actor's
+    last Tanh is the paper's; CleanRL's actor has none)."""
 
     def linear(n_in, n_out, std=math.sqrt(2)):
         layer = nn.Linear(n_in, n_out)
@@ -226,7 +226,8 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def act(self, raw_obs):
-        """The env's action for raw observations: the mean action, clipped, rescaled (Sec. 7's tester)."""
+        """The env's action for raw observations: the mean action, clipped (a no-op after the actor's Tanh,
+        kept for safety), rescaled (Sec. 7's tester)."""
         mean = self.mean_action(torch.as_tensor(raw_obs, dtype=torch.float32)).numpy()
         return to_env_action(mean.clip(-1.0, 1.0), self.low, self.high)
 
@@ -389,7 +390,7 @@ def collect_rollout(envs, agent, acting_ms, ms_dataset, reward_scaler, run, std,
     T, N = args.num_steps, len(envs)
     # A threshold given as --ms-threshold is fixed: it wins over dynamic mode, as over every other source
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
-    # Fig. 2's eps from the main generator, all T steps' at once (CleanRL draws each step's at that step)
+    # Fig. 2's eps from the main generator, all T steps' in one call (CleanRL draws each step's at that step)
     noise = torch.randn((T, N, agent.act_dim)).numpy()
     draw_std = std.numpy() if torch.is_tensor(std) else std  # a tensor if learned: numpy, like the means
     acting = acting_ms is not None
@@ -410,7 +411,7 @@ def collect_rollout(envs, agent, acting_ms, ms_dataset, reward_scaler, run, std,
     for step in range(T):
         r.obs[step] = run.next_obs
         mean = agent_policy(r.obs[step])
-        if acting and ms_draws[step]:  # speed code: MS's mean only at those steps (at all: 12 us more a step)
+        if acting and ms_draws[step]:  # speed code: MS's mean only at those steps (12 us a step saved)
             mean = np.where(use_agent[step][:, None], mean, ms_policy(r.obs[step]))
         # Alg. 1: action <- pi(action | state), a = mu(s) + std * eps (Fig. 2)
         action = mean + draw_std * noise[step]
@@ -484,8 +485,7 @@ def prepare_batch(agent, acting_ms, rollout, std, log_std, args):
     b["returns"] = flat_tensor(returns, -1)
     b["values"] = flat_tensor(values, -1)
     # Eq. 4.3: the denominator is the density of the behaviour policy (PPO's old policy while MS is off),
-    # computed in torch from the stored actions; behavior_mean, the mean that drew each action, is for
-    # update()'s log of Eq. 4.5
+    # computed in torch from the stored actions. And the mean that drew each action, for Eq. 4.5's log
     if acting_ms is None:
         b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std, log_std)
         b["behavior_mean"] = agent_mean
@@ -531,8 +531,8 @@ def minibatch_loss(agent, ms, b, idx, ms_nobs, ms_actions, ms_idx, args):
 
 def clip_grad_norms_(param_lists, max_norm):
     """Speed code: bit for bit what nn.utils.clip_grad_norm_ called once per list gives (the agent's
-    parameters, MS's: each net clipped by its own norm), in a third of the calls. The plain form slows an
-    eager run by some 4%."""
+    parameters, MS's: each net clipped by its own norm, so that MS's gradients never scale the agent's), in a
+    third of the plain form's torch calls. The plain form slows an eager run by some 4%."""
     grads = [[p.grad for p in params] for params in param_lists]
     norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
     start = 0
@@ -604,8 +604,8 @@ def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_
         "ms_sample_fraction": n_ms / batch_size,
         "clipped_agent": n_clipped_agent,
         "clipped_ms": n_clipped_ms,
-        "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),
-        "agent_clip_fraction": n_clipped_agent / max(1, agent_samples),
+        "ms_clip_share": n_clipped_ms / max(1.0, n_clipped_agent + n_clipped_ms),  # of the clipped (Table 4)
+        "agent_clip_fraction": n_clipped_agent / max(1, agent_samples),  # of the agent's (CleanRL's clipfrac)
     }
 
 
