@@ -68,14 +68,15 @@ def std_schedule(step, std_init, decay_rate, decay_freq, std_min):
 
 
 def threshold_ms(best_return, factor):
-    """Eq. 5.1, factor * best, written as best - (1 - factor) |best|: the same for best >= 0, and for best < 0
-    below best, not above it (factor * best would be). fixed_threshold, after the divider, picks best."""
+    """Eq. 5.1's threshold for one factor (the flag --ms-threshold-factor; the paper's argmax over factors is
+    Fig. 3's sweep): factor * best, written as best - (1 - factor) |best| so that a negative best gives a
+    threshold below it. best: PPO's best episode, which fixed_threshold (after the divider) looks up."""
     return best_return - (1.0 - factor) * abs(best_return)
 
 
 def gaussian_logprob(action, mean, std, log_std):
-    """log N(action; mean, std^2 I), summed over action dims. std and log_std: numbers (Table 1's std and its
-    math.log) or tensors of one per action dim (a learned std: its exp and the log-std parameter itself)."""
+    """log N(action; mean, std^2 I), summed over action dims. std and log_std are both numbers (Table 1's std
+    and math.log(std)) or both tensors of one per action dim (exp(log-std) and the learned log-std)."""
     z = (action - mean) / std
     return (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
@@ -87,8 +88,8 @@ def entropy_of(log_std, act_dim):
 
 
 def behavior_logprob(action, agent_mean, ms_mean, std, log_std, p, use_agent, mode):
-    """Eq. 4.2-4.3, the behaviour policy's log-density: mixture, log(p N(a; mu_agent) + (1 - p)
-    N(a; mu_ms)); selected, the log-density of the policy that drew the action."""
+    """Eq. 4.2-4.3, the behaviour policy's log-density. mixture (the default): the density of the policy that
+    draws, log(p N(a; mu_agent) + (1 - p) N(a; mu_ms)); selected: that of the one that drew this action."""
     agent_lp = gaussian_logprob(action, agent_mean, std, log_std)
     ms_lp = gaussian_logprob(action, ms_mean, std, log_std)
     if mode == "selected":
@@ -127,9 +128,9 @@ def value_loss(new_value, old_value, returns, clip_coef, clip):
 
 
 def penalty(actor_mean, actions):
-    """Eq. 4.5's L^E: the mean squared gap between the actor's means and `actions`. update() logs it twice:
-    against the behaviour actions (L^E), and against the means that drew them, which leaves out the noise
-    the std adds to the actions (detail 11)."""
+    """Eq. 4.5's L^E: the mean squared gap between the actor's means and `actions`, the sampled actions as
+    Eq. 4.5 has them (noise included). update() also logs it against the means that drew the actions, which
+    leaves out the noise the std adds (detail 11)."""
     return ((actor_mean - actions) ** 2).mean()
 
 
@@ -234,8 +235,8 @@ class Agent(nn.Module):
 
 def numpy_policy(actor, obs_norm):
     """Speed code: the rollout's means, computed in numpy from copies of obs_norm and of the actor's Linear
-    layers (actor[::2]; each is followed by a Tanh). The copies hold because neither net changes during a
-    rollout (detail 3). The plain form, Agent.mean_action under no_grad, costs 35 us more a step (Hopper)."""
+    layers (actor[::2], each followed by a Tanh): neither actor nor normaliser changes during a rollout
+    (detail 3). The plain form, Agent.mean_action under no_grad, costs 35 us more a step (Hopper)."""
     kinds = [type(m) for m in actor]
     if not kinds or kinds != [nn.Linear, nn.Tanh] * (len(kinds) // 2):
         raise ValueError(f"numpy_policy mirrors Linear-Tanh stacks only, not {kinds}")
@@ -386,7 +387,7 @@ class Rollout:
 
 
 def collect_rollout(envs, agent, acting_ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
-    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (acting_ms None: MS off)."""
+    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (acting_ms None: MS idle)."""
     T, N = args.num_steps, len(envs)
     # A threshold given as --ms-threshold is fixed: it wins over dynamic mode, as over every other source
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
@@ -484,8 +485,8 @@ def prepare_batch(agent, acting_ms, rollout, std, log_std, args):
     b["advantages"] = flat_tensor(advantages, -1)
     b["returns"] = flat_tensor(returns, -1)
     b["values"] = flat_tensor(values, -1)
-    # Eq. 4.3: the denominator is the density of the behaviour policy (PPO's old policy while MS is off),
-    # computed in torch from the stored actions. And the mean that drew each action, for Eq. 4.5's log
+    # Eq. 4.3: the denominator, the behaviour policy's density (PPO's old policy while MS is off), from the
+    # stored actions and the rollout's nets (CleanRL stores it as it samples); behavior_mean: for update's log
     if acting_ms is None:
         b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std, log_std)
         b["behavior_mean"] = agent_mean
@@ -530,9 +531,9 @@ def minibatch_loss(agent, ms, b, idx, ms_nobs, ms_actions, ms_idx, args):
 
 
 def clip_grad_norms_(param_lists, max_norm):
-    """Speed code: bit for bit what nn.utils.clip_grad_norm_ called once per list gives (the agent's
-    parameters, MS's: each net clipped by its own norm, so that MS's gradients never scale the agent's), in a
-    third of the plain form's torch calls. The plain form slows an eager run by some 4%."""
+    """Gradient-norm clipping with a norm per net, the agent's and MS's (CleanRL clips its one net; a joint
+    norm would let MS's gradients scale the agent's). Speed code: bit for bit what nn.utils.clip_grad_norm_
+    called once per list gives, in a third of its torch calls (the plain form slows an eager run by 4%)."""
     grads = [[p.grad for p in params] for params in param_lists]
     norms = torch._foreach_norm([g for net_grads in grads for g in net_grads], 2.0)
     start = 0
@@ -674,7 +675,7 @@ def make_learner(args, obs_dim, act_dim, low, high):
     return Learner(agent, ms, optimizer, ms_dataset, reward_scaler, ms_rng)
 
 
-# progress.csv's columns after global_step and episodic_return, by TensorBoard group (a tag: group/name)
+# Logging only: progress.csv's columns after its first two, by TensorBoard group (a tag: group/name)
 TAG_GROUPS = {
     "charts": "std sps learning_rate",
     "losses": "policy_loss value_loss entropy approx_kl agent_clip_fraction penalty penalty_mean_gap",
