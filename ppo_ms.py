@@ -88,8 +88,8 @@ def entropy_of(log_std, act_dim):
 
 
 def behavior_logprob(action, agent_mean, ms_mean, std, log_std, p, use_agent, mode):
-    """Eq. 4.2-4.3, the behaviour policy's log-density. mixture (the default): the density of the policy that
-    draws, log(p N(a; mu_agent) + (1 - p) N(a; mu_ms)); selected: that of the one that drew this action."""
+    """Eq. 4.2-4.3, the behaviour policy's log-density. mixture (the default): the whole mixture's, log(p
+    N(a; mu_agent) + (1 - p) N(a; mu_ms)); selected: that of the one policy, agent or MS, that drew a."""
     agent_lp = gaussian_logprob(action, agent_mean, std, log_std)
     ms_lp = gaussian_logprob(action, ms_mean, std, log_std)
     if mode == "selected":
@@ -151,8 +151,8 @@ def perturb_state(state, rng, noise):
     """Sec. 7: add U[-0.1, 0.1] or multiply by U[0.9, 1.1] element-wise; `mixed` picks one per row."""
     if noise == "none":
         return state
-    # Both noises are drawn for every row and the unused one dropped, so that the numbers a row's noise gets
-    # do not depend on which noise was picked for it or for the rows before it
+    # Both noises (add and mul) are drawn for every row and the unused one dropped: the random stream then
+    # runs the same whichever noise a row gets, and a seed's test is reproducible
     added = state + rng.uniform(-0.1, 0.1, state.shape)
     multiplied = state * rng.uniform(0.9, 1.1, state.shape)
     if noise == "mixed":
@@ -387,13 +387,13 @@ class Rollout:
 
 
 def collect_rollout(envs, agent, acting_ms, ms_dataset, reward_scaler, run, std, args, ms_rng, writer=None):
-    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (acting_ms None: MS idle)."""
+    """Alg. 1's loop body for T steps of N envs: pick a policy, act, step, store (acting_ms: MS if active)."""
     T, N = args.num_steps, len(envs)
     # A threshold given as --ms-threshold is fixed: it wins over dynamic mode, as over every other source
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Fig. 2's eps from the main generator, all T steps' in one call (CleanRL draws each step's at that step)
     noise = torch.randn((T, N, agent.act_dim)).numpy()
-    draw_std = std.numpy() if torch.is_tensor(std) else std  # a tensor if learned: numpy, like the means
+    draw_std = std.numpy() if torch.is_tensor(std) else std  # std, a tensor if learned: numpy, as the means
     acting = acting_ms is not None
     use_agent = np.ones((T, N), bool)  # the agent draws every action while MS is inactive
     if acting:  # Eq. 4.2: the drawing policy per env and step, from MS's own generator
@@ -486,7 +486,7 @@ def prepare_batch(agent, acting_ms, rollout, std, log_std, args):
     b["returns"] = flat_tensor(returns, -1)
     b["values"] = flat_tensor(values, -1)
     # Eq. 4.3: the denominator, the behaviour policy's density (PPO's old policy while MS is off), from the
-    # stored actions and the rollout's nets (CleanRL stores it as it samples); behavior_mean: for update's log
+    # stored actions and the rollout's nets (CleanRL stores it as it samples); behavior_mean: update logs it
     if acting_ms is None:
         b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std, log_std)
         b["behavior_mean"] = agent_mean
@@ -581,7 +581,7 @@ def update(agent, ms, optimizer, b, ms_dataset, args, ms_rng, step_fn=minibatch_
                 agent, ms if train_ms else None, optimizer, param_lists, b, idx, ms_batch, args
             )
             epoch_log_ratio[idx] = log_ratio.detach()
-        # CleanRL's approximate KL, over the whole epoch's log-ratios (CleanRL's: its last minibatch's)
+        # The approximate KL by CleanRL's formula, over the whole epoch (CleanRL: over the last minibatch)
         kl, epoch_clipped = ratio_stats(epoch_log_ratio, b["ms_drawn"], args.clip_coef)
         clipped += epoch_clipped
         if args.target_kl is not None and kl > args.target_kl:
@@ -668,7 +668,7 @@ def make_learner(args, obs_dim, act_dim, low, high):
         with torch.random.fork_rng(devices=[]):
             ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
         params += list(ms.parameters())
-    # One Adam for agent and MS: Adam acts per parameter, so this is two Adams at the same learning rate
+    # One Adam for agent and MS: per parameter, two Adams at one learning rate (MS's skipped until it trains)
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel
     ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
