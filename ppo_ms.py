@@ -893,10 +893,8 @@ def check_args(args, argv=()):  # argv: the command line, where a flag counts as
             raise UsageError(f"{flag} must lie in {interval}, got {value}")
     if args.env_id is not None and not args.env_id.strip():
         raise UsageError("--env-id is empty: pass a gymnasium id, such as Hopper-v4")
-    if args.run_name and (Path(args.run_name).name != args.run_name or args.run_name == ".."):
-        raise UsageError(
-            f"--run-name {args.run_name!r} must name one folder; --output-dir gives where it goes"
-        )
+    if (name := args.run_name) is not None and (not name.strip() or name == ".." or Path(name).name != name):
+        raise UsageError(f"--run-name {name!r} must name one folder; --output-dir gives where it goes")
     if args.std_mode == "learned" and (given := {a.split("=")[0] for a in argv} & set(STD_FLAGS)):
         raise UsageError(f"{' '.join(sorted(given))} set Table 1's fixed std: drop with --std-mode learned")
     std_init, decay_rate, decay_freq, std_min = std_params(args)

@@ -555,6 +555,7 @@ BAD_INPUT = [
     (["--env-id", "  "], "--env-id is empty"),
     (["--run-name", "a/b"], "--run-name 'a/b' must name one folder"),
     (["--run-name", ".."], "--run-name '..' must name one folder"),
+    (["--run-name", ""], "--run-name '' must name one folder"),
     (["--eval-only", "--checkpoint", "x.pt", "--run-name", "../x"], "--run-name '../x' must name one folder"),
 ]
 
