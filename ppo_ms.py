@@ -393,7 +393,7 @@ def collect_rollout(envs, agent, acting_ms, ms_dataset, reward_scaler, run, std,
     dynamic = ms_dataset is not None and args.ms_threshold is None and args.ms_threshold_mode == "dynamic"
     # Fig. 2's eps from the main generator, all T steps' in one call (CleanRL draws each step's at that step)
     noise = torch.randn((T, N, agent.act_dim)).numpy()
-    draw_std = std.numpy() if torch.is_tensor(std) else std  # std, a tensor if learned: numpy, as the means
+    draw_std = std.numpy() if torch.is_tensor(std) else std  # a learned std is a tensor: make it numpy
     acting = acting_ms is not None
     use_agent = np.ones((T, N), bool)  # the agent draws every action while MS is inactive
     if acting:  # Eq. 4.2: the drawing policy per env and step, from MS's own generator
@@ -486,7 +486,7 @@ def prepare_batch(agent, acting_ms, rollout, std, log_std, args):
     b["returns"] = flat_tensor(returns, -1)
     b["values"] = flat_tensor(values, -1)
     # Eq. 4.3: the denominator, the behaviour policy's density (PPO's old policy while MS is off), from the
-    # stored actions and the rollout's nets (CleanRL stores it as it samples); behavior_mean: update logs it
+    # stored actions and the rollout's nets (CleanRL stores it as it samples); behavior_mean: penalty_mean_gap
     if acting_ms is None:
         b["behavior_lp"] = gaussian_logprob(b["actions"], agent_mean, std, log_std)
         b["behavior_mean"] = agent_mean
@@ -668,14 +668,14 @@ def make_learner(args, obs_dim, act_dim, low, high):
         with torch.random.fork_rng(devices=[]):
             ms = make_mlp(obs_dim, act_dim, 0.01, tanh_out=True, generator=ms_rng)
         params += list(ms.parameters())
-    # One Adam for agent and MS: per parameter, two Adams at one learning rate (MS's skipped until it trains)
+    # One Adam for both: Adam works per parameter, so it is two Adams at one learning rate
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)  # fused: one kernel
-    ms_dataset = MSDataset(args.ms_dataset_size, args.num_envs) if ms else None
+    ms_dataset = None if ms is None else MSDataset(args.ms_dataset_size, args.num_envs)
     reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
     return Learner(agent, ms, optimizer, ms_dataset, reward_scaler, ms_rng)
 
 
-# Logging only: progress.csv's columns after its first two, by TensorBoard group (a tag: group/name)
+# Logging only: progress.csv's columns after global_step and episodic_return, by TensorBoard group
 TAG_GROUPS = {
     "charts": "std sps learning_rate",
     "losses": "policy_loss value_loss entropy approx_kl agent_clip_fraction penalty penalty_mean_gap",
