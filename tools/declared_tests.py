@@ -80,13 +80,14 @@ def compared(groups, name, preset):
     return [k for k in groups if k[1:] == (name, preset) and groups[k] and base_of(k) in groups]
 
 
-def pooled_differences(groups, name, preset, score, how="normalised", unit_score=None):
-    """{env: the paired differences divided by scale()}, over the envs with pairs and a scale."""
+def pooled_differences(groups, name, preset, score, how="normalised", unit_score=None, positive=False):
+    """{env: the paired differences divided by scale()}, over the envs with pairs and a scale (positive: a
+    scale above 0, a design's rule that an env where PPO is no better than random leaves the pool)."""
     out = {}
     for key in compared(groups, name, preset):
         d = paired_differences(groups, key, score)
         unit = scale(groups, key[0], preset, score, how, unit_score)
-        if d and unit:
+        if d and unit and (unit > 0 or not positive):
             out[key[0]] = np.array(d) / unit
     return out
 
@@ -198,11 +199,14 @@ def primaries(tests, family=PRIMARY):
     return sum(tests.get(s) is not None for s in family)
 
 
-def pooled_tests(groups, name, preset, scores, family=PRIMARY, unit_of=NORMALISED_BY):
+def pooled_tests(groups, name, preset, scores, family=PRIMARY, unit_of=NORMALISED_BY, positive=False):
     """The declared pooled tests of a paired variant against PPO, Holm over family, each score's d divided by
-    the scale of unit_of's score for it (a study design's: tools/reporting/designs.py): ({score: {env: d}},
-    {score: test}, {score: Holm-adjusted p})."""
-    strata = {s: pooled_differences(groups, name, preset, s, unit_score=unit_of.get(s)) for s in scores}
+    the scale of unit_of's score for it (a study design's: tools/reporting/designs.py; positive: only envs
+    whose scale is above 0): ({score: {env: d}}, {score: test}, {score: Holm-adjusted p})."""
+    strata = {
+        s: pooled_differences(groups, name, preset, s, unit_score=unit_of.get(s), positive=positive)
+        for s in scores
+    }
     tests = {s: pooled_test(x) if x else None for s, x in strata.items()}
     return strata, tests, adjusted(tests, family)
 

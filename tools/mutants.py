@@ -398,6 +398,11 @@ MUTANTS = {
     ],
     "tools/declared_tests.py": [
         (
+            "the learned-std design keeps an env where PPO is no better than random",
+            "if d and unit and (unit > 0 or not positive):",
+            "if d and unit:",
+        ),
+        (
             "the noisy test normalised by PPO's training mean",
             PPO_VALUES,
             '    x = values_of(groups, (env, "ppo", preset), "final_avg_return")',

@@ -31,6 +31,7 @@ from fake_studies import (
     section,
     sign_flip_by_enumeration,
     write_early_stopped_test,
+    write_fake_run,
 )
 from reporting.cells import fmt_p
 from reporting.designs import DESIGNS
@@ -242,6 +243,42 @@ def test_heldout_design_d_on_one_scale_and_one_holm_family_of_three(tmp_path):
     assert walker[4].startswith(f"{np.mean(gain['test_mean']['Walker2d-v5']):+.1f} [")
     clean = PER_ENV.format("PPO_MS", "paired by seed", "clean-test mean")
     assert row(lines, "Swimmer-v5", "5", clean)[5] == "5 of 5"
+
+
+def test_the_learned_std_design_leaves_an_env_where_ppo_is_no_better_than_random_out_and_names_it(tmp_path):
+    """--design learned_std: the held-out design (one scale, one Holm family of three), but Hopper-v4, where
+    PPO's mean final training return (10) lies below the random return (17.67), leaves the pool and the
+    table names it; the held-out design keeps it, divided by its negative scale."""
+    d, _, _ = heldout_study(tmp_path / "runs")
+    for seed, final in enumerate([8.0, 9.0, 10.0, 11.0, 12.0], start=1):  # scale 10 - 17.67 < 0
+        for method, gain in (("ppo", 0.0), ("ppo_ms", 5.0)):
+            run = write_fake_run(
+                tmp_path / "runs", "Hopper-v4", method, seed, final + gain, [1.0, final], [final]
+            )
+            write_early_stopped_test(run, [final + gain], "eval_clean", "none")
+    groups = groups_of(load_runs(str(tmp_path / "runs"))[0])
+    family = DESIGNS["learned_std"].family
+    assert (
+        family == DESIGNS["heldout"].family and DESIGNS["learned_std"].unit_of == DESIGNS["heldout"].unit_of
+    )
+    strata = DESIGNS["learned_std"].pooled_tests(groups, "ppo_ms", "standard", family)[0]
+    kept = DESIGNS["heldout"].pooled_tests(groups, "ppo_ms", "standard", family)[0]
+    for s in family:
+        assert sorted(strata[s]) == list(HELDOUT_ENVS) and sorted(kept[s]) == sorted(
+            [*HELDOUT_ENVS, "Hopper-v4"]
+        )
+        for env in HELDOUT_ENVS:
+            assert strata[s][env] == pytest.approx(d[s][env], rel=1e-9)
+    assert kept["final_avg_return"]["Hopper-v4"] == pytest.approx(np.full(5, 5.0 / (10.0 - 17.67)))
+    text = " ".join(
+        section(report_of(tmp_path / "runs", tmp_path / "out", design="learned_std"), HELDOUT_PRIMARY)
+    )
+    assert "Left out of the pool, PPO's scale at or below 0 there: Hopper-v4." in text
+    assert "pooled over LunarLanderContinuous-v3, Swimmer-v5, Walker2d-v5." in text
+    heldout = " ".join(
+        section(report_of(tmp_path / "runs", tmp_path / "out2", design="heldout"), HELDOUT_PRIMARY)
+    )
+    assert "Left out" not in heldout and "Hopper-v4, LunarLanderContinuous-v3" in heldout
 
 
 def test_heldout_robustness_rows_leave_each_env_out(tmp_path):

@@ -19,6 +19,7 @@ from declared_tests import (
     outcome,
     paired_differences,
     primaries,
+    scale,
     scipy_p,
     sign_flip_p,
     unpaired_pooled_test,
@@ -83,10 +84,18 @@ def primary_tables(groups, name, preset, design="default"):
         return [], []
     what, base = names_of(name, preset)
     envs = ", ".join(sorted(set().union(*strata.values())))
+    left_out = ""  # a design with a positive scale names the envs that left its pool
+    if declared.positive_scale:
+        unit = declared.unit_of.get(family[0], family[0])  # its one scale (the held-out design's)
+        paired = sorted({key[0] for key in compared(groups, name, preset)})
+        left = [e for e in paired if (scale(groups, e, preset, unit, unit_score=unit) or 0) <= 0]
+        left_out = (
+            f" Left out of the pool, {base}'s scale at or below 0 there: {', '.join(left)}." if left else ""
+        )
     lines = [
         f"{what} minus {base} of the same seed, divided by {base}'s mean "
         + declared.d_scale.format(base=base)
-        + f", pooled over {envs}. p: "
+        + f", pooled over {envs}.{left_out} p: "
         "two-sided sign-flip permutation test of the mean of d (exact over all 2^n sign patterns up to "
         f"{EXACT_MAX_PAIRS} pairs, else {PERMUTATIONS:,} random ones, seed {TEST_SEED}); CI: percentile "
         f"bootstrap, seeds resampled within each env ({TEST_RESAMPLES:,} resamples, seed {TEST_SEED}). "

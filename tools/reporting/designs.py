@@ -21,11 +21,12 @@ class Design(NamedTuple):
     rule_end: str  # ... the end of the rule for a test to pass
     own_family: str  # ... the clean test in a family of its own, where a study has one
     about: str  # the design in --design's help
+    positive_scale: bool = False  # an env whose scale is at or below 0 leaves the pool (and is named)
 
     def pooled_tests(self, groups, name, preset, scores):
         """The declared pooled tests of a paired variant against PPO under this design: ({score: {env: d}},
         {score: test}, {score: Holm-adjusted p})."""
-        return pooled_tests(groups, name, preset, scores, self.family, self.unit_of)
+        return pooled_tests(groups, name, preset, scores, self.family, self.unit_of, self.positive_scale)
 
 
 # The held-out study's (results/heldout/README.md): the clean test, the final training return and the noisy
@@ -63,3 +64,11 @@ DESIGNS = {
         "family, every d on the training return's scale, and its robustness rows",
     ),
 }
+# The learned-std study's (results/learned_std/README.md): the held-out design, and an env whose scale is at
+# or below 0 (PPO no better than random there) leaves the pool, declared before the study's first run
+DESIGNS["learned_std"] = DESIGNS["heldout"]._replace(
+    page="results/learned_std/README.md",
+    about="results/learned_std/README.md: the held-out design, and an env whose scale (PPO's mean final "
+    "training return minus random) is at or below 0 leaves the pool",
+    positive_scale=True,
+)
