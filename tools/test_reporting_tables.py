@@ -167,3 +167,34 @@ def test_the_trained_agents_table_lists_the_seeds_whose_folder_holds_agent_pt(tm
         "",
     ]
     assert not any(line.startswith("| Hopper-v4 | PPO_MS |") for line in table)
+
+
+STD_MODES = (
+    "## Descriptive, no claim: PPO with a learned std beside PPO with Table 1's fixed std (the baseline "
+    "study's), and CleanRL's published PPO"
+)
+
+
+def test_a_learned_std_ppo_is_set_beside_the_baseline_studys_fixed_std_ppo_and_cleanrls(tmp_path):
+    """Per env both studies have: each PPO's mean +- std over seeds [seeds] of the final training return and
+    the noisy test (the mean of its episodes), and CleanRL's published 1M figure where there is one."""
+    learned = {"Hopper-v4": [100.0, 200.0, 300.0], "Ant-v4": [10.0, 20.0]}
+    fixed = {"Hopper-v4": [1000.0, 1400.0], "Ant-v4": [5.0], "HalfCheetah-v4": [7.0, 9.0]}  # no learned runs
+    for env, finals in learned.items():
+        for seed, final in enumerate(finals, start=1):
+            for method in ("ppo", "ppo_ms"):
+                write_fake_run(
+                    tmp_path / "runs", env, method, seed, final, [1.0, final], [final + 1.0], "learned"
+                )
+    for env, finals in fixed.items():
+        for seed, final in enumerate(finals, start=1):
+            write_fake_run(tmp_path / "base", env, "ppo", seed, final, [1.0, final], [final - 1.0])
+    baseline = load_runs(str(tmp_path / "base"))[0]
+    table = section(report_of(tmp_path / "runs", tmp_path / "out", baseline=baseline), STD_MODES)
+    rows = [line for line in table if line.startswith("| ") and "env" not in line]
+    assert rows == [
+        "| Ant-v4 | 15.0 +- 7.1 [2] | 5.0 +- 0.0 [1] | 16.0 +- 7.1 [2] | 4.0 +- 0.0 [1] | - |",
+        "| Hopper-v4 | 200.0 +- 100.0 [3] | 1200.0 +- 282.8 [2] | 201.0 +- 100.0 [3] | 1199.0 +- 282.8 [2] "
+        "| 2383 +- 272 |",
+    ]
+    assert STD_MODES not in report_of(tmp_path / "runs", tmp_path / "out2")  # no baseline: no table

@@ -23,6 +23,7 @@ from .tables import (
     questions_table,
     score_table,
     shares_table,
+    std_modes_table,
     unfinished_table,
 )
 
@@ -74,9 +75,9 @@ def intro_lines(runs, unfinished, design):
     ]
 
 
-def sections(runs, unfinished, expect=(), primary="ppo_ms", design="default"):
+def sections(runs, unfinished, expect=(), primary="ppo_ms", design="default", baseline=()):
     """[(title, lines, whether the README's block shows it)] of results.md; design: DESIGNS' of the primary
-    tests."""
+    tests; baseline: another study's runs (a learned std's PPO is set beside its fixed-std PPO)."""
     groups = groups_of(runs, unfinished)
     seeds = seeds_counter(groups, unfinished, expect)
     question_envs = {env for env, name, _ in groups if name in NAMES and name not in PAPER_METHODS}
@@ -160,6 +161,12 @@ def sections(runs, unfinished, expect=(), primary="ppo_ms", design="default"):
             False,
         ),
         ("The trained agents", agents_table(groups), True),
+        (
+            "Descriptive, no claim: PPO with a learned std beside PPO with Table 1's fixed std (the baseline "
+            "study's), and CleanRL's published PPO",
+            std_modes_table(groups, groups_of(baseline)) if baseline else [],
+            False,
+        ),
         ("Pairing check: PPO_MS's progress.csv against PPO's of the same seed", pairing_table(groups), False),
         (
             "The study's questions",
@@ -176,7 +183,7 @@ def write_report(
     """results.md (and, with figures, the figures) into out_dir; returns results.md's lines and its
     sections."""
     os.makedirs(out_dir, exist_ok=True)
-    parts = sections(runs, list(unfinished), expect, primary, design)
+    parts = sections(runs, list(unfinished), expect, primary, design, baseline)
     if figures:
         draw_figures(runs, out_dir, primary, baseline)
     lines = ["# Results", ""]

@@ -1,6 +1,6 @@
 """The descriptive tables of results.md: Tables 2 and 3 (one value per run), the IQM over envs of
 normalised scores, Table 4's shares, the pairing check, early stopping, the factor sweep, the study's
-questions, the trained agents and the unfinished runs."""
+questions, the trained agents, the unfinished runs, and a learned std's PPO beside a fixed one's."""
 
 import os
 
@@ -40,6 +40,35 @@ PAPER = {
         "HalfCheetah-v4": (432.1, 1003.31),
     },
 }
+
+
+# CleanRL's published PPO (ppo_continuous_action.py, learned std) at 1M steps: (mean, std) over its seeds
+CLEANRL_1M = {"Hopper-v4": (2383.0, 272.0), "HalfCheetah-v4": (1443.0, 46.0)}
+
+
+def std_modes_table(groups, baseline, preset="learned"):
+    """Descriptive, no claim: this study's PPO (preset: its groups' name for a learned std) beside a
+    baseline study's PPO with Table 1's fixed std (its standard preset), per env both have, for the final
+    training return and the noisy test; and CleanRL's published 1M PPO where there is a figure."""
+    lines = header(
+        "env",
+        "training return, learned std (mean +- std [seeds])",
+        "fixed std",
+        "noisy test, learned std",
+        "fixed std",
+        "CleanRL's published 1M (training return)",
+    )
+    envs = sorted(k[0] for k in groups if k[1:] == ("ppo", preset) and (k[0], "ppo", "standard") in baseline)
+    for env in envs:
+        cells = []
+        for score in ("final_avg_return", "test_mean"):
+            for study, key in ((groups, (env, "ppo", preset)), (baseline, (env, "ppo", "standard"))):
+                x = [r[score] for r in scored(study.get(key, []), score)]
+                spread = np.std(x, ddof=1) if len(x) > 1 else 0.0
+                cells.append(f"{np.mean(x):.1f} +- {spread:.1f} [{len(x)}]" if x else "n/a")
+        published = "{:.0f} +- {:.0f}".format(*CLEANRL_1M[env]) if env in CLEANRL_1M else "-"
+        lines.append(f"| {env} | " + " | ".join(cells) + f" | {published} |")
+    return lines if len(lines) > 2 else []
 
 
 def paper_value(key, score):
