@@ -1299,8 +1299,9 @@ def train(args):
     def request_stop(signum, frame):
         if stop and signum == signal.SIGINT and not writing_records:
             raise KeyboardInterrupt
-        if not stop:  # at once, by os.write: a print while tqdm writes can raise
-            os.write(2, b"\nstopping after this iteration, its records saved; Ctrl-C again stops now\n")
+        if not stop:  # at once, by os.write: a print while tqdm writes can raise (a new line ends the bar's)
+            answer = "stopping after this iteration, its records saved; Ctrl-C again stops now\n"
+            os.write(2, ("\n" * args.progress + answer).encode())
         stop.append(signum)
 
     handlers = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}

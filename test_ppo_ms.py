@@ -944,6 +944,7 @@ def test_sigint_keeps_checkpoint_and_logs(tmp_path):
     lines = err.splitlines()  # answered at once, once: before the run's last line
     answer = "stopping after this iteration, its records saved; Ctrl-C again stops now"
     assert lines.count(answer) == 1 and lines.index(answer) < len(lines) - 1, err
+    assert lines[0] == answer, err  # no bar (--no-progress): no blank line before it
     assert lines[-1].startswith("interrupted: agent.pt, summary.json in ") and "--resume" in lines[-1], err
     summary = json.loads((tmp_path / "stopped" / "summary.json").read_text())
     assert summary["interrupted"] is True and 0 < summary["global_step"] < 2_000_000

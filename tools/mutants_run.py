@@ -254,8 +254,8 @@ RUN_MUTANTS = {
         ),
         (
             "a Ctrl-C is not answered until the iteration ends",
-            "            os.write(2, b",
-            "            0 and os.write(2, b",
+            '            os.write(2, ("\\n" * args.progress + answer).encode())',
+            "            pass",
         ),
         (
             "every signal is answered",
