@@ -1449,7 +1449,7 @@ def parse_args(argv):
 def tyro_message(box):
     """tyro's error box as one line: its message (up to the box's first rule); unknown flags named as flags
     (their values left out), with the flags tyro suggests instead ("perhaps you meant")."""
-    lines = [line.strip("│╭╮╰╯ ") for line in box.splitlines()[1:]]  # after the title, its rule (if plain)
+    lines = [line.strip("│╭╮╰╯ ") for line in box.splitlines()[1:]]  # the title's line dropped
     rules = set("─-")  # a box's, or a plain one's (tyro writes a plain box where it cannot draw one)
     body = lines[1:] if lines and set(lines[0]) <= rules else lines
     message = " ".join(takewhile(lambda text: text and not set(text) <= rules, body))

@@ -2546,10 +2546,9 @@ def test_a_learned_std_run_records_its_mode_and_std_and_its_agent_loads_acts_and
 # ----------------------------------------------------------------------------- the file's shape
 def test_the_file_keeps_its_line_budget_with_the_method_first():
     """ppo_ms.py, as `ruff format` writes it (CI checks that it is), is at most 1,500 lines; one divider
-    ends the method's part within the first 790, so that a student can stop reading there. The three issues
-    filed together gave 1,420 (Speed II +30, the learned std +20, the newcomer's edges +20); Speed II took
-    48 and the newcomer's edges 81 (its fixes, their tests' hooks, the comments three fresh readers asked
-    for): over by 80, a number the team has to decide on, not this test."""
+    ends the method's part within the first 790, so that a student can stop reading there. The planned
+    budget was 1,420; the one-call compiled step, the bad-input and stop edges and the method's comments
+    took 80 more: the number is a decision to take, not this test's."""
     with open(ppo_ms.__file__) as f:
         lines = f.read().splitlines()
     dividers = [
