@@ -339,43 +339,62 @@ def read_json(*parts):
         return json.load(f)
 
 
-def test_every_committed_heldout_record_is_complete_and_of_the_declared_design():
-    """results/heldout/runs, as far as the grid got: each record holds its 8 files, trained 5M steps (2,441
-    whole rollouts) by the one pinned ppo_ms.py, both 500-episode tests from eval seed 12345 by that same
-    file, and each PPO_MS run's threshold is Eq. 5.1 with factor 0.8 on the best episode of its seed's PPO
-    run."""
+# Each declared grid's records: (envs, seeds, the folders' preset, total_timesteps, the steps that fit in
+# whole rollouts, progress.csv's rows, each test's episodes, the flags every run shares)
+GRIDS = {
+    "heldout": (HELDOUT_ENVS, 5, "standard", 5_000_000, 4_999_168, 2441, 500, {"std_preset": "standard"}),
+    "learned_std": (
+        ("Ant-v4", "HalfCheetah-v4", "Hopper-v4", "BipedalWalker-v3", *HELDOUT_ENVS),
+        10,
+        "learned",
+        1_000_000,
+        999_424,
+        488,
+        100,
+        {"std_mode": "learned", "ent_coef": 0.0, "compiled_by_process": [True]},
+    ),
+}
+
+
+@pytest.mark.parametrize("study", GRIDS)
+def test_every_committed_record_of_a_declared_grid_is_complete_and_of_its_design(study):
+    """results/<study>/runs, as far as the grid got: each record holds its 8 files, trained its budget in
+    whole rollouts by the one pinned ppo_ms.py with the study's flags, both tests from eval seed 12345 by
+    that same file, and each PPO_MS run's threshold is Eq. 5.1 with factor 0.8 on the best episode of its
+    seed's PPO run."""
     import ppo_ms
 
-    names = sorted(os.listdir(HELDOUT_RUNS))
-    assert names, "no held-out record committed"
+    envs, seeds, grid_preset, budget, steps, rows, episodes, flags = GRIDS[study]
+    runs = os.path.join(ROOT, "results", study, "runs")
+    names = sorted(os.listdir(runs))
+    assert names, f"no {study} record committed"
     versions = set()
     for name in names:
         env, method, preset, seed = name.split("__")
-        assert (env in HELDOUT_ENVS, method, preset, seed) in [
-            (True, m, "standard", f"s{k}") for m in ("ppo", "ppo_ms") for k in range(1, 6)
+        assert (env in envs, method, preset, seed) in [
+            (True, m, grid_preset, f"s{k}") for m in ("ppo", "ppo_ms") for k in range(1, seeds + 1)
         ], name
-        assert sorted(os.listdir(os.path.join(HELDOUT_RUNS, name))) == HELDOUT_FILES, name
-        s = read_json(HELDOUT_RUNS, name, "summary.json")
-        assert (s["env_id"], s["exp_name"], f"s{s['seed']}", s["std_preset"]) == (env, method, seed, preset)
-        assert (s["total_timesteps"], s["global_step"], s["interrupted"]) == (5_000_000, 4_999_168, False), (
-            name
-        )
+        assert sorted(os.listdir(os.path.join(runs, name))) == HELDOUT_FILES, name
+        s = read_json(runs, name, "summary.json")
+        assert (s["env_id"], s["exp_name"], f"s{s['seed']}") == (env, method, seed)
+        assert {k: s[k] for k in flags} == flags, name
+        assert (s["total_timesteps"], s["global_step"], s["interrupted"]) == (budget, steps, False), name
         assert (
             s["ms_enabled"] == (method == "ppo_ms")
             and s["ms_p"] == 0.95
             and s["ms_threshold_mode"] == "fixed"
         )
-        with open(os.path.join(HELDOUT_RUNS, name, "progress.csv")) as f:
-            assert len(f.read().splitlines()) == 1 + 2441, name
+        with open(os.path.join(runs, name, "progress.csv")) as f:
+            assert len(f.read().splitlines()) == 1 + rows, name
         versions.add((s["code_sha256"], s["git_commit"]))
         for test, noise in (("eval.json", "mixed"), ("eval_clean.json", "none")):
-            e = read_json(HELDOUT_RUNS, name, test)
-            assert (e["env_id"], e["episodes"], e["noise"], e["eval_seed"]) == (env, 500, noise, 12345), name
+            e = read_json(runs, name, test)
+            assert (e["env_id"], e["episodes"], e["noise"], e["eval_seed"]) == (env, episodes, noise, 12345)
             assert e["code_sha256"] == e["trained_code_sha256"] == s["code_sha256"], name
         if method == "ppo_ms":
             partner = name.replace("__ppo_ms__", "__ppo__")
             assert partner in names, f"{name} before its PPO run"
-            best = read_json(HELDOUT_RUNS, partner, "summary.json")["best_return"]
+            best = read_json(runs, partner, "summary.json")["best_return"]
             assert s["ms_threshold"] == pytest.approx(ppo_ms.threshold_ms(best, 0.8), rel=1e-9, abs=1e-9), (
                 name
             )
