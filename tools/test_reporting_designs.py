@@ -443,14 +443,15 @@ def test_the_heldout_declaration_precedes_every_record_and_carries_none():
 
 
 def declared_sections(text):
-    """The page's '## Design' and '## The declared tests' sections, as one string."""
+    """The page's '## Design' and '## The declared tests' sections, as one string (a page's last section
+    has no blank line before a next one: trailing blank lines do not count)."""
     keep, out = False, []
     for line in text.splitlines():
         if line.startswith("## "):
             keep = line in ("## Design", "## The declared tests")
         if keep:
             out.append(line)
-    return "\n".join(out)
+    return "\n".join(out).rstrip()
 
 
 @pytest.mark.parametrize("study", ["heldout", "learned_std"])

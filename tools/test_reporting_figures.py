@@ -3,7 +3,7 @@ Fig. 7 and the early-stopped agents' violins."""
 
 import pytest
 from fake_studies import factor_study, fake_group, write_early_stopped_test
-from reporting.figures import budget_label, draw_figures, mean_band
+from reporting.figures import budget_label, draw_figures, mean_band, std_steps
 from reporting.runs import load_runs
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -47,3 +47,27 @@ def test_fig_3_fig_7_and_the_early_stopped_violins_are_drawn(tmp_path):
         assert (tmp_path / "greedy_out" / name).stat().st_size > 10000
     assert not (tmp_path / "greedy_out" / "sweep.png").exists()
     assert budget_label(load_runs(str(standard))[0], "PPO") == "PPO, 1M steps, ppo_ms.py 0ther"
+
+
+def test_a_learned_std_study_gets_its_std_curves_its_own_profiles_and_no_schedule_steps(tmp_path):
+    """A learned std changes every iteration: no "std steps down" line for it (Table 1's runs keep theirs).
+    A study of learned-std runs only gets the profiles and the clean-against-noisy figure of those runs,
+    std.png (the learned std over training) and, with a baseline, learned_vs_standard.png."""
+    rows = [{"global_step": str(1000 * k), "std": str(1.0 - 0.1 * k)} for k in (1, 2, 3)]
+    assert std_steps([{"std_preset": "standard", "progress": rows}]) == [1000, 2000]
+    assert std_steps([{"std_preset": "learned", "progress": rows}]) == []
+    learned, standard = tmp_path / "learned", tmp_path / "standard"
+    for env in ("Hopper-v4", "Ant-v4"):
+        for method, finals in (("ppo", [100.0, 200.0, 150.0]), ("ppo_ms", [150.0, 250.0, 160.0])):
+            fake_group(learned, env, method, finals, preset="learned", total_timesteps=3000)
+        fake_group(standard, env, "ppo", [100.0, 150.0], total_timesteps=3000)
+    for run_dir in learned.iterdir():
+        write_early_stopped_test(run_dir, [300.0, 310.0], stem="eval_clean", noise="none")
+    for out, baseline in (("alone", ()), ("beside", load_runs(str(standard))[0])):
+        (tmp_path / out).mkdir()
+        draw_figures(load_runs(str(learned))[0], str(tmp_path / out), baseline=baseline)
+        for name in ("profile.png", "clean_vs_noisy.png", "std.png", "curves.png"):
+            assert (tmp_path / out / name).stat().st_size > 10000, (out, name)
+    assert (tmp_path / "beside" / "learned_vs_standard.png").stat().st_size > 10000
+    assert not (tmp_path / "alone" / "learned_vs_standard.png").exists()
+    assert not list(tmp_path.glob("*/greedy_vs_standard.png"))

@@ -190,7 +190,9 @@ def test_a_learned_std_ppo_is_set_beside_the_baseline_studys_fixed_std_ppo_and_c
         for seed, final in enumerate(finals, start=1):
             write_fake_run(tmp_path / "base", env, "ppo", seed, final, [1.0, final], [final - 1.0])
     baseline = load_runs(str(tmp_path / "base"))[0]
-    table = section(report_of(tmp_path / "runs", tmp_path / "out", baseline=baseline), STD_MODES)
+    lines = report_of(tmp_path / "runs", tmp_path / "out", baseline=baseline)
+    table = section(lines, STD_MODES)
+    assert any("its actions sampled with the learned std and, for PPO_MS" in line for line in lines)
     rows = [line for line in table if line.startswith("| ") and "env" not in line]
     assert rows == [
         "| Ant-v4 | 15.0 +- 7.1 [2] | 5.0 +- 0.0 [1] | 16.0 +- 7.1 [2] | 4.0 +- 0.0 [1] | - |",

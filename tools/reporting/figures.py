@@ -59,10 +59,12 @@ def mean_band(group, key):
 
 
 def std_steps(runs):
-    """The steps where the std schedule steps down, read from progress.csv's std column: the iteration with
-    the new std starts at the step of the row before it."""
+    """The steps where Table 1's std schedule steps down, read from progress.csv's std column: the iteration
+    with the new std starts at the step of the row before it (a learned std changes every iteration: none)."""
     steps = set()
     for r in runs:
+        if r.get("std_preset") == "learned":
+            continue
         rows = [row for row in r["progress"] if row.get("std", "") != ""]
         steps |= {int(a["global_step"]) for a, b in zip(rows, rows[1:]) if a["std"] != b["std"]}
     return sorted(steps)
@@ -148,20 +150,28 @@ def plot_per_env(
     save(fig, path)
 
 
-def plot_profiles(groups, path):
+def figure_preset(groups):
+    """The preset whose runs the profiles and the clean-against-noisy figure draw: the standard schedule's,
+    else a learned std's (None: neither, as in the greedy study)."""
+    presets = {p for _, _, p in groups}
+    return next((p for p in ("standard", "learned") if p in presets), None)
+
+
+def plot_profiles(groups, path, preset="standard"):
     """Performance profiles (rliable): the fraction of runs whose normalised score exceeds tau."""
     from rliable import library as rly
     from rliable import plot_utils
 
-    envs = normalisable(groups, "ppo_ms")
-    names = [n for n in NAMES if envs and normalisable(groups, n) == envs]
+    envs = normalisable(groups, "ppo_ms", preset)
+    names = [n for n in NAMES if envs and normalisable(groups, n, preset) == envs]
     if not names:
         return
     measured = scores_in(groups)
     fig, axes = pyplot().subplots(1, len(measured), figsize=(5.5 * len(measured), 4))
     for ax, score in zip(axes, measured):
         scores = {
-            NAMES[n]: matrix(groups, [(e, n, "standard") for e in envs], score, normalise=True) for n in names
+            label(n, preset): matrix(groups, [(e, n, preset) for e in envs], score, normalise=True)
+            for n in names
         }
         values = np.concatenate([x.ravel() for x in scores.values()])
         taus = np.linspace(min(0.0, values.min()), max(1.5, values.max()), 101)
@@ -237,25 +247,21 @@ def plot_sweep(groups, path):
     save(fig, path)
 
 
-def plot_clean_against_noisy(groups, path):
+def plot_clean_against_noisy(groups, path, preset="standard"):
     """Per env: each agent's clean-test mean against its noisy-test mean, one marker per method, the seed
     beside it; the diagonal: equal scores."""
-    envs = sorted({e for (e, n, p), g in groups.items() if p == "standard" and scored(g, "clean_mean")})
+    envs = sorted({e for (e, n, p), g in groups.items() if p == preset and scored(g, "clean_mean")})
     if not envs:
         return
     fig, axes = pyplot().subplots(1, len(envs), figsize=(4.2 * len(envs), 4.0), squeeze=False)
     for ax, env in zip(axes[0], envs):
         points = []
-        for k, name in enumerate(
-            n for n in NAMES if scored(groups.get((env, n, "standard"), []), "clean_mean")
-        ):
+        for k, name in enumerate(n for n in NAMES if scored(groups.get((env, n, preset), []), "clean_mean")):
             runs = [
-                r for r in scored(groups[(env, name, "standard")], "clean_mean") if r["test_mean"] is not None
+                r for r in scored(groups[(env, name, preset)], "clean_mean") if r["test_mean"] is not None
             ]
             x, y = [r["test_mean"] for r in runs], [r["clean_mean"] for r in runs]
-            ax.scatter(
-                x, y, s=22, color=f"C{k}", marker="os^D"[k % 4], label=label(name, "standard"), zorder=3
-            )
+            ax.scatter(x, y, s=22, color=f"C{k}", marker="os^D"[k % 4], label=label(name, preset), zorder=3)
             for r in runs:
                 ax.annotate(
                     str(r["seed"]),
@@ -287,9 +293,16 @@ def budget_label(runs, what):
     return f"{what}, {budgets} steps, ppo_ms.py {'/'.join(v[:8] for v in code_versions(runs))}"
 
 
-def plot_baseline(groups, baseline, path):
+# plot_baseline's title, by the study's preset: the greedy schedule is the paper's (Fig. 7), a learned std not
+BESIDE_STANDARD = {
+    "greedy": "Fig. 7: PPO with the greedy std schedule beside the standard one",
+    "learned": "PPO with a learned std beside the standard schedule's fixed std (Table 1)",
+}
+
+
+def plot_baseline(groups, baseline, out_dir):
     """Fig. 7: the study's PPO of each non-standard preset beside the baseline study's standard PPO, on the
-    envs both have."""
+    envs both have, into <preset>_vs_standard.png (greedy_vs_standard.png: Fig. 7)."""
     standard = {k: g for k, g in baseline.items() if k[1:] == ("ppo", "standard") and g}
     study = {
         k: g
@@ -301,11 +314,12 @@ def plot_baseline(groups, baseline, path):
     def named(key, group):
         return budget_label(group, label(*key[1:]) + ("" if key in study else ", baseline"))
 
+    presets = sorted({k[2] for k in study})
     if study:
         plot_per_env(
             both,
-            path,
-            "Fig. 7: PPO with the greedy std schedule beside the standard one (two "
+            os.path.join(out_dir, f"{'_'.join(presets)}_vs_standard.png"),
+            f"{'; '.join(BESIDE_STANDARD.get(p, p) for p in presets)} (two "
             "studies: their budgets and code versions in the legend)\nline: mean over seeds; band: "
             "min-max; dashed: the std schedule's steps",
             ["episodic return"],
@@ -375,8 +389,19 @@ def draw_figures(runs, out_dir, primary="ppo_ms", baseline=()):
         ["episodic_return"],
         lambda n: n in NAMES,
     )
-    plot_profiles(groups, path("profile.png"))
-    plot_clean_against_noisy(groups, path("clean_vs_noisy.png"))
+    preset = figure_preset(groups)
+    if preset:
+        plot_profiles(groups, path("profile.png"), preset)
+        plot_clean_against_noisy(groups, path("clean_vs_noisy.png"), preset)
     plot_sweep(groups, path("sweep.png"))
     if baseline:
-        plot_baseline(groups, groups_of(baseline), path("greedy_vs_standard.png"))
+        plot_baseline(groups, groups_of(baseline), out_dir)
+    learned = {k: g for k, g in groups.items() if k[2] == "learned" and any(r["progress"] for r in g)}
+    if learned:  # the learned std over training (progress.csv's std: the mean over the action's dims)
+        plot_per_env(
+            learned,
+            path("std.png"),
+            f"The learned std over training (the mean over the action's dimensions)\n{band}",
+            ["std"],
+            ["std"],
+        )

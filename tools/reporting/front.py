@@ -28,6 +28,14 @@ STUDIES = [
     ("factor", "results/factor/runs/test", "ppo_ms_tuned", "standard", "results/factor/README.md", "default"),
     ("greedy", "results/greedy/runs", "ppo_ms", "greedy", "results/greedy/README.md", "default"),
     ("heldout", "results/heldout/runs", "ppo_ms", "standard", "results/heldout/README.md", "heldout"),
+    (
+        "learned std",
+        "results/learned_std/runs",
+        "ppo_ms",
+        "learned",
+        "results/learned_std/README.md",
+        "learned_std",
+    ),
 ]
 
 
@@ -75,11 +83,11 @@ def summary_lines(root=ROOT):
     lines = [
         "d: for each env and seed, PPO_MS's score minus PPO's, divided by how far PPO's mean score on "
         "that env lies above a random policy's (for the clean test, and for every test of the held-out "
-        "study, PPO's mean final training return above the random return instead); the study's d pools "
-        "its envs. d = 0: no difference; d = +1: PPO_MS gains as much again as PPO's score above random. "
-        "A test passes when its Holm-adjusted p (over the study's primary tests) is below 0.05. An env's "
-        "share of the sum of d above 100% means the other envs' differences, taken together, went the "
-        "other way.",
+        "and learned-std studies, PPO's mean final training return above the random return instead); the "
+        "study's d pools its envs. d = 0: no difference; d = +1: PPO_MS gains as much again as PPO's score "
+        "above random. A test passes when its Holm-adjusted p (over the study's primary tests) is below "
+        "0.05. An env's share of the sum of d above 100% means the other envs' differences, taken together, "
+        "went the other way.",
         "",
         *header(
             "study",

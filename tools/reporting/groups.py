@@ -101,15 +101,13 @@ def scores_in(groups):
     return [s for s in SCORES if any(r.get(s) is not None for g in groups.values() for r in g)]
 
 
-def normalisable(groups, name):
-    """Envs with a random-policy return where PPO and the method both have runs with every score."""
+def normalisable(groups, name, preset="standard"):
+    """Envs with a random-policy return where PPO and the method of preset both have runs with every score."""
     return [
         env
         for env in sorted({k[0] for k in groups})
         if env in RANDOM_RETURN
-        and all(
-            scored(groups.get((env, n, "standard"), []), s) for n in ("ppo", name) for s in scores_in(groups)
-        )
+        and all(scored(groups.get((env, n, preset), []), s) for n in ("ppo", name) for s in scores_in(groups))
     ]
 
 

@@ -51,6 +51,8 @@ def intro_lines(runs, unfinished, design):
     declared."""
     clean = any(r.get("clean_mean") is not None for r in runs)
     clean_test = " and the clean-test mean (the same agent on the env's own states)" if clean else ""
+    learned = runs and all(r.get("std_preset") == "learned" for r in runs)
+    std = "the learned std" if learned else "the schedule's fixed std"
     return version_lines(runs) + [
         "",
         budget_line(runs),
@@ -58,7 +60,7 @@ def intro_lines(runs, unfinished, design):
         (
             f"{len(runs)} finished runs, {len(unfinished)} unfinished. Scores, one number per run (the seed "
             "is the unit): the final average training return (the mean return of the last 10 training "
-            "episodes: the behaviour policy's, its actions sampled with the schedule's fixed std and, for "
+            f"episodes: the behaviour policy's, its actions sampled with {std} and, for "
             "PPO_MS once MS is active, a share 1 - p of them from MS), the learning curve's AUC (the mean of "
             "progress.csv's episodic_return over every iteration that has one)"
             f"{',' if clean else ' and'} the noisy-test mean (the agent alone, its mean action, MS "
