@@ -370,6 +370,25 @@ MUTANTS = {
             "runs = [r for (e, _, p), g in groups.items() if e == env for r in g]",
         ),
     ],
+    "tools/reporting/figures.py": [
+        (
+            "a learned std's curves get a schedule step at every iteration",
+            'if r.get("std_preset") == "learned":',
+            "if False:",
+        ),
+        (
+            "a learned-std study's profiles and clean-against-noisy figure are not drawn",
+            'return next((p for p in ("standard", "learned") if p in presets), None)',
+            'return "standard" if "standard" in presets else None',
+        ),
+    ],
+    "tools/reporting/pages.py": [
+        (
+            "results.md says a learned std's actions were sampled with Table 1's fixed std",
+            'std = "the learned std" if learned else "the schedule\'s fixed std"',
+            'std = "the schedule\'s fixed std"',
+        ),
+    ],
     "tools/reporting/tables.py": [
         (
             "the early-stopping table's PPO_MS columns swapped",

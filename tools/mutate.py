@@ -1,11 +1,11 @@
 """Mutation check of the test suite: plant one plausible bug at a time in ppo_ms.py, tools/reporting/,
 declared_tests.py or run_all.sh and count the bugs the suite catches (a test fails) and the ones it misses.
-170 mutants (tools/mutants.py; the run's groups in tools/mutants_run.py): 80 in ppo_ms.py (Eq. 4.1-4.5,
+173 mutants (tools/mutants.py; the run's groups in tools/mutants_run.py): 80 in ppo_ms.py (Eq. 4.1-4.5,
 Dataset_MS, GAE and bootstrapping, the scalers, the update's arithmetic, the learned std, the flags' checks,
 the saved agent, the noisy test, and --resume, the run folder and the test's records), 28 more in its stops,
 --resume and records run against those tests (the CLI and signal ones too), 17 in --compile's one-call step
 and its resumes run against --compile's tests, 28 in summary.json after each stop and resume, the windows
-of a stop, the machine record and the console's lines run against theirs, 11 in tools/reporting/, 5 in
+of a stop, the machine record and the console's lines run against theirs, 14 in tools/reporting/, 5 in
 declared_tests.py, 1 in run_all.sh.
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl python tools/mutate.py      # every mutant
