@@ -3,7 +3,7 @@ Fig. 7 and the early-stopped agents' violins."""
 
 import pytest
 from fake_studies import factor_study, fake_group, write_early_stopped_test
-from reporting.figures import budget_label, draw_figures, mean_band, std_steps
+from reporting.figures import budget_label, draw_figures, env_axes, mean_band, std_steps
 from reporting.runs import load_runs
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -71,3 +71,17 @@ def test_a_learned_std_study_gets_its_std_curves_its_own_profiles_and_no_schedul
     assert (tmp_path / "beside" / "learned_vs_standard.png").stat().st_size > 10000
     assert not (tmp_path / "alone" / "learned_vs_standard.png").exists()
     assert not list(tmp_path.glob("*/greedy_vs_standard.png"))
+
+
+def test_more_than_four_envs_wrap_onto_further_rows_of_panels():
+    """Seven envs, two panels each: two blocks of four columns, each env's two panels one above the other,
+    the last block's empty column hidden; four envs or fewer stay on one row per panel."""
+    envs = [f"Env{k}-v0" for k in range(7)]
+    fig, by_row, width = env_axes(envs, 2, 4.5, 3.8)
+    assert (len(by_row), [len(row) for row in by_row], width) == (2, [7, 7], 18.0)
+    assert [ax.get_subplotspec().get_topmost_subplotspec().rowspan.start for ax in by_row[1]] == [1] * 4 + [
+        3
+    ] * 3
+    assert sum(ax.get_visible() for ax in fig.axes) == 14 and len(fig.axes) == 16
+    fig, by_row, width = env_axes(envs[:3], 1, 4.2, 4.0, min_width=0.0)
+    assert (len(fig.axes), width) == (3, 4.2 * 3)

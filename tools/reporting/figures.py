@@ -122,6 +122,25 @@ def suptitle(fig, title, width, fontsize=11):
     )
 
 
+MAX_COLUMNS = 4  # envs side by side in a figure; more go on to further rows
+
+
+def env_axes(envs, rows, panel_width, panel_height, min_width=7.0):
+    """A figure of `rows` panels per env, at most MAX_COLUMNS envs to a row of them: (fig, [[one axes per env]
+    per row], its width); the panels no env fills are hidden."""
+    columns = min(len(envs), MAX_COLUMNS)
+    blocks = -(-len(envs) // columns)
+    width = max(min_width, panel_width * columns)
+    fig, axes = pyplot().subplots(
+        rows * blocks, columns, figsize=(width, panel_height * rows * blocks), squeeze=False
+    )
+    by_row = [[axes[j // columns * rows + r][j % columns] for j in range(len(envs))] for r in range(rows)]
+    used = {id(ax) for row in by_row for ax in row}
+    for ax in axes.flat:
+        ax.set_visible(id(ax) in used)
+    return fig, by_row, width
+
+
 def plot_per_env(
     groups,
     path,
@@ -137,8 +156,7 @@ def plot_per_env(
     envs = sorted({env for (env, name, _), g in groups.items() if which(name) and g})
     if not envs:
         return
-    width = max(7.0, 4.5 * len(envs))
-    fig, axes = pyplot().subplots(len(keys), len(envs), figsize=(width, 3.8 * len(keys)), squeeze=False)
+    fig, axes, width = env_axes(envs, len(keys), 4.5, 3.8)
     for row, key, ylabel in zip(axes, keys, ylabels):
         for ax, env in zip(row, envs):
             members = [(name(k, g), g) for k, g in groups.items() if k[0] == env and which(k[1]) and g]
@@ -253,7 +271,7 @@ def plot_clean_against_noisy(groups, path, preset="standard"):
     envs = sorted({e for (e, n, p), g in groups.items() if p == preset and scored(g, "clean_mean")})
     if not envs:
         return
-    fig, axes = pyplot().subplots(1, len(envs), figsize=(4.2 * len(envs), 4.0), squeeze=False)
+    fig, axes, width = env_axes(envs, 1, 4.2, 4.0, min_width=0.0)
     for ax, env in zip(axes[0], envs):
         points = []
         for k, name in enumerate(n for n in NAMES if scored(groups.get((env, n, preset), []), "clean_mean")):
@@ -282,7 +300,7 @@ def plot_clean_against_noisy(groups, path, preset="standard"):
         fig,
         "The agents alone: clean test against noisy test, one point per agent (its mean over "
         "episodes); numbers: seeds",
-        4.2 * len(envs),
+        width,
     )
     save(fig, path)
 
@@ -339,9 +357,10 @@ def draw_figures(runs, out_dir, primary="ppo_ms", baseline=()):
     def path(name):
         return os.path.join(out_dir, name)
 
+    scheduled = any(r.get("std_preset") != "learned" for r in runs)  # a learned std has no steps to draw
     band = (
         "line: mean over seeds; band: min-max over seeds; ticks on the top edge and shading: each seed's "
-        "MS activation and their range; dashed: the std schedule's steps"
+        "MS activation and their range" + ("; dashed: the std schedule's steps" if scheduled else "")
     )
     plot_per_env(
         groups,
