@@ -209,9 +209,12 @@ def plot_profiles(groups, path, preset="standard"):
             xlabel="normalised score (PPO mean = 1, random = 0)",
             ylabel="fraction of runs above",
         )
-        ax.set_title(f"{SCORES[score]} ({', '.join(envs)})", fontsize=9)
+        where = ", ".join(envs) if len(envs) <= MAX_COLUMNS else f"{len(envs)} envs"  # many: in the title
+        ax.set_title(f"{SCORES[score]} ({where})", fontsize=9)
         ax.legend(fontsize=8)
-    fig.suptitle(f"Performance profiles (bands: 95% CIs, groups of {MIN_SEEDS}+ seeds only)", fontsize=11)
+    listed = "" if len(envs) <= MAX_COLUMNS else f"\nenvs: {', '.join(envs)}"
+    title = f"Performance profiles (bands: 95% CIs, groups of {MIN_SEEDS}+ seeds only){listed}"
+    fig.suptitle(title, fontsize=11)
     save(fig, path)
 
 
