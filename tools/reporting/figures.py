@@ -1,6 +1,7 @@
 """The figures of a study: training curves (with MS's activation and the std schedule's steps), noisy-test
 violins, the penalty, rliable's performance profiles, the factor sweep (Fig. 3), clean against noisy test,
-and Fig. 7's greedy PPO beside a baseline study's standard one."""
+a learned std over training, and a baseline study's standard PPO beside this one's greedy (Fig. 7) or
+learned-std PPO. Per-env figures put at most MAX_COLUMNS envs side by side."""
 
 import os
 import textwrap
