@@ -2180,12 +2180,16 @@ def test_a_run_killed_at_a_random_moment_resumes_to_its_full_budget(tmp_path):
         except (OSError, ValueError, TypeError):  # not there yet, or a row half flushed
             return False
 
-    try:
+    try:  # the run paused while its records are read, so that it cannot write the next row before the kill
         deadline = time.time() + 600
-        while proc.poll() is None and time.time() < deadline and not past_the_rows_records():
+        while proc.poll() is None and time.time() < deadline:
+            proc.send_signal(signal.SIGSTOP)
+            if past_the_rows_records():
+                break
+            proc.send_signal(signal.SIGCONT)
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it was killed"
-        proc.kill()
+        proc.kill()  # SIGKILL ends a stopped process too
         proc.wait()
     finally:
         proc.kill()
